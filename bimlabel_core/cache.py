@@ -1,0 +1,92 @@
+"""Parquet caches keyed by the hashes of their inputs; written to a temporary folder, then renamed."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from bimlabel_core.ifc_model import BimModel, IngestSettings, read_models
+
+CACHE_VERSION = "1"
+"""Bump when a cached format or the computation behind it changes."""
+
+
+def file_digest(paths: Iterable[str | Path], extra: str = "") -> str:
+    """SHA-256 over the contents of the files, in order, and an extra settings string."""
+    digest = hashlib.sha256(CACHE_VERSION.encode())
+    for path in paths:
+        digest.update(Path(path).name.encode() + b"\0")
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(block)
+    digest.update(extra.encode())
+    return digest.hexdigest()
+
+
+def write_atomically(folder: Path, writer: Callable[[Path], None]) -> Path:
+    """Run writer(tmp_folder) then rename tmp_folder to folder; a reader never sees a partial folder."""
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    try:
+        writer(tmp)
+        if folder.exists():
+            shutil.rmtree(folder)
+        os.replace(tmp, folder)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return folder
+
+
+def model_cache_folder(paths: list[str | Path], settings: IngestSettings, cache_dir: Path) -> Path:
+    return cache_dir / f"bim-{file_digest(paths, settings.cache_key())[:24]}"
+
+
+def load_model(paths: list[str | Path], settings: IngestSettings, cache_dir: Path | None) -> BimModel:
+    """read_models through a cache under cache_dir (None: no cache)."""
+    if cache_dir is None:
+        return read_models(paths, settings)
+    for path in paths:
+        if not Path(path).is_file():
+            raise ValueError(f"{path}: no such file")
+    folder = model_cache_folder(paths, settings, Path(cache_dir))
+    if (folder / "meta.json").is_file():
+        return read_cached_model(folder)
+    model = read_models(paths, settings)
+    write_atomically(folder, lambda tmp: write_cached_model(model, tmp))
+    return model
+
+
+def write_cached_model(model: BimModel, folder: Path) -> None:
+    pq.write_table(model.elements, folder / "elements.parquet")
+    vertices = pa.table({axis: model.vertices_m[:, i] for i, axis in enumerate("xyz")})
+    faces = pa.table({
+        "a": model.faces[:, 0], "b": model.faces[:, 1], "c": model.faces[:, 2], "element": model.face_element,
+    })
+    pq.write_table(vertices, folder / "vertices.parquet")
+    pq.write_table(faces, folder / "faces.parquet")
+    meta = {"source_files": list(model.source_files), "warnings": list(model.warnings)}
+    (folder / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
+
+
+def read_cached_model(folder: Path) -> BimModel:
+    meta = json.loads((folder / "meta.json").read_text())
+    vertices = pq.read_table(folder / "vertices.parquet")
+    faces = pq.read_table(folder / "faces.parquet")
+    return BimModel(
+        elements=pq.read_table(folder / "elements.parquet"),
+        vertices_m=np.stack([vertices.column(a).to_numpy() for a in "xyz"], axis=1).astype(np.float32),
+        faces=np.stack([faces.column(c).to_numpy() for c in "abc"], axis=1).astype(np.int32),
+        face_element=faces.column("element").to_numpy().astype(np.int32),
+        source_files=tuple(meta["source_files"]),
+        warnings=tuple(meta["warnings"]),
+    )

@@ -1,0 +1,1 @@
+"""Renderers: element-index and depth buffers per photo, backends chosen by name."""

@@ -1,0 +1,1 @@
+"""Thin Prefect tasks over bimlabel_core."""
