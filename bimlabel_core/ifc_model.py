@@ -181,6 +181,8 @@ def _read_one(path: Path, settings: IngestSettings) -> dict[str, _Element]:
             status = "no representation"
         elif len(faces) == 0:
             status = "representation gave no triangles"
+            if getattr(element, "HasOpenings", None):
+                status += " (its openings remove all of its body)"
         else:
             status = "ok"
         if gid in out:
@@ -303,7 +305,7 @@ def _merge(per_file, names, priority) -> tuple[dict[str, _Element], list[str]]:
             winner = merged[gid].row["source_file"]
             warnings.append(f"GlobalId {gid} is in {a} and {b} with different geometry; {winner} wins")
     for warning in warnings:
-        log.warning(warning)
+        log.info(warning)
     return merged, warnings
 
 
@@ -332,11 +334,13 @@ def _assemble(merged: dict[str, _Element], names: tuple[str, ...], warnings: tup
             owner_parts.append(np.full(len(element.faces), index, np.int32))
             offset += len(element.vertices)
     table = pa.Table.from_pylist([e.row for e in elements], schema=ELEMENT_SCHEMA)
+    if not vertex_parts:
+        vertex_parts, face_parts, owner_parts = [np.zeros((0, 3))], [np.zeros((0, 3))], [np.zeros(0)]
     return BimModel(
         elements=table,
-        vertices_m=np.concatenate(vertex_parts).astype(np.float32) if vertex_parts else np.zeros((0, 3), np.float32),
-        faces=np.concatenate(face_parts).astype(np.int32) if face_parts else np.zeros((0, 3), np.int32),
-        face_element=np.concatenate(owner_parts) if owner_parts else np.zeros(0, np.int32),
+        vertices_m=np.concatenate(vertex_parts).astype(np.float32),
+        faces=np.concatenate(face_parts).astype(np.int32),
+        face_element=np.concatenate(owner_parts).astype(np.int32),
         source_files=names,
         warnings=warnings,
     )

@@ -18,7 +18,7 @@ def summarise_model(model: BimModel) -> dict:
         (cat or "unmapped") for cat, ok in zip(categories, with_geometry, strict=True) if ok
     )
     no_triangles = Counter(
-        c for c, s in zip(classes, statuses, strict=True) if s == "representation gave no triangles"
+        c for c, s in zip(classes, statuses, strict=True) if s.startswith("representation gave no triangles")
     )
     no_rep = Counter(c for c, s in zip(classes, statuses, strict=True) if s == "no representation")
     return {

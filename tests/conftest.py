@@ -16,3 +16,23 @@ def shared_data() -> Path:
             pytest.fail(f"{SHARED_DATA} is missing but CI is set: the real test data must be present")
         pytest.skip(f"{SHARED_DATA} is absent (clone the project beside shared/)")
     return SHARED_DATA
+
+
+MODEL_CACHE = Path(__file__).resolve().parents[1] / ".cache" / "test-models"
+"""Triangulated models shared by test runs (ignored by git; a clean clone rebuilds it)."""
+
+
+@pytest.fixture(scope="session")
+def schependomlaan_files(shared_data) -> list[Path]:
+    files = sorted((shared_data / "ifc" / "schependomlaan").glob("*.ifczip"))
+    assert len(files) == 13
+    return files
+
+
+@pytest.fixture(scope="session")
+def schependomlaan_model(schependomlaan_files):
+    """The 13 Schependomlaan files as one federated model (through the model cache)."""
+    from bimlabel_core.cache import load_model
+    from bimlabel_core.ifc_model import IngestSettings
+
+    return load_model(schependomlaan_files, IngestSettings(), MODEL_CACHE)

@@ -1,0 +1,1 @@
+"""Synthetic sites: IFC models, camera trajectories, photo-like renders, SfM inputs."""
