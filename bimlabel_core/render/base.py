@@ -1,0 +1,152 @@
+"""The renderer interface: a scene drawn once per observation, one element-index buffer per photo.
+
+A pixel belongs to the element hit first by the ray through its centre (COLMAP convention: the centre
+of the top-left pixel is (0.5, 0.5)) under the camera's own lens model. Backends are chosen by name and
+imported only when chosen; `reference` casts one ray per pixel and is the truth the others are
+tested against.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from bimlabel_core.camera_models import Camera, unsupported_for_rendering
+
+NEAR_M = 1e-4
+"""Surfaces closer to the camera centre than this (z, metres) are not drawn."""
+TIE_TOLERANCE_M = 0.001
+"""Surfaces along one ray within this depth of the nearest (coincident faces of elements modelled twice,
+as in federated models) are a tie: the element of best (lowest) priority wins, so the label cannot
+flip between them under a tiny pose change."""
+DEFAULT_AMODAL_MARGIN = 1.0
+"""Canvas margin for full silhouettes, as a fraction of the image size on each side (bop_toolkit: 1.0)."""
+
+BACKENDS = {
+    "numba": "bimlabel_core.render.numba_zbuffer:NumbaRenderer",
+    "reference": "bimlabel_core.render.reference:ReferenceRenderer",
+    "opengl": "bimlabel_core.render.opengl:OpenGLRenderer",
+}
+
+
+@dataclass(frozen=True)
+class Scene:
+    """The triangles drawn at one observation: every element that physically exists."""
+
+    vertices_m: npt.NDArray[np.float32]
+    """(n, 3) float32 world frame, metres."""
+    faces: npt.NDArray[np.int32]
+    """(m, 3) int32, each element's faces contiguous."""
+    face_element: npt.NDArray[np.int32]
+    """(m,) int32 element index of every face (an index into the model's element table)."""
+    priority: npt.NDArray[np.int32] | None = None
+    """(n_elements,) int32 rank per element for depth ties, lower wins, equal ranks: nearer wins;
+    None: all equal (plain nearest surface)."""
+    tie_tolerance_m: float = TIE_TOLERANCE_M
+
+    @classmethod
+    def from_model(cls, model, element_mask: npt.NDArray[np.bool_] | None = None,
+                   priority: npt.NDArray[np.int32] | None = None,
+                   tie_tolerance_m: float = TIE_TOLERANCE_M) -> Scene:
+        """The faces of the elements where element_mask is True (all when None); ties go by
+        `priority`, by default the element index: the model's source files in the order given, then
+        GlobalId, so the first file wins."""
+        if priority is None:
+            priority = np.arange(model.num_elements, dtype=np.int32)
+        keep = (np.ones(len(model.faces), bool) if element_mask is None
+                else np.asarray(element_mask, bool)[model.face_element])
+        return cls(np.ascontiguousarray(model.vertices_m, np.float32),
+                   np.ascontiguousarray(model.faces[keep], np.int32),
+                   np.ascontiguousarray(model.face_element[keep], np.int32),
+                   None if priority is None else np.ascontiguousarray(priority, np.int32),
+                   float(tie_tolerance_m))
+
+    def priorities(self) -> npt.NDArray[np.int32]:
+        """Tie rank of every element index that occurs (all 0 by default)."""
+        n = int(self.face_element.max()) + 1 if len(self.face_element) else 0
+        if self.priority is None:
+            return np.zeros(n, dtype=np.int32)
+        if len(self.priority) < n:
+            raise ValueError(f"scene priority has {len(self.priority)} entries for {n} elements")
+        return self.priority
+
+    def element_ranges(self) -> dict[int, tuple[int, int]]:
+        """element index -> (first face, end face) of its contiguous run of faces."""
+        if len(self.face_element) == 0:
+            return {}
+        starts = np.flatnonzero(np.r_[True, self.face_element[1:] != self.face_element[:-1]])
+        ends = np.r_[starts[1:], len(self.face_element)]
+        ids = self.face_element[starts]
+        if len(np.unique(ids)) != len(ids):
+            raise ValueError("scene faces of one element must be contiguous")
+        return {int(e): (int(s), int(t)) for e, s, t in zip(ids, starts, ends, strict=True)}
+
+
+@dataclass(frozen=True)
+class Rendering:
+    """What one photo sees."""
+
+    element_index: npt.NDArray[np.int32]
+    """(height, width) int32 element index of the first surface along each pixel's ray, -1 for none."""
+    depth_m: npt.NDArray[np.float32]
+    """(height, width) float32 camera-frame z of that surface, metres; inf for none."""
+    visible_px: dict[int, int] = field(default_factory=dict)
+    """element index -> pixels in element_index."""
+
+
+class Renderer(Protocol):
+    """Prepared once per scene (uploads, acceleration structures); render() once per photo."""
+
+    def render(self, camera: Camera, cam_from_world: npt.ArrayLike) -> Rendering: ...
+
+    def full_silhouette_px(self, camera: Camera, cam_from_world: npt.ArrayLike, elements: list[int],
+                           margin: float = DEFAULT_AMODAL_MARGIN) -> dict[int, int]:
+        """element -> pixels of its projection ignoring occlusion, on a canvas extending the image by
+        margin x (width, height) on each side (px_count_all)."""
+        ...
+
+
+def get_renderer(name: str, scene: Scene) -> Renderer:
+    """The backend called `name`, prepared for `scene`; its module is imported only now."""
+    if name not in BACKENDS:
+        raise ValueError(f"renderer backend {name!r} is not known (choose from {', '.join(BACKENDS)})")
+    module_name, class_name = BACKENDS[name].split(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ValueError(f"renderer backend {name!r} needs a package that is missing: {exc}") from None
+    return getattr(module, class_name)(scene)
+
+
+def check_renderable(camera: Camera) -> None:
+    reason = unsupported_for_rendering(camera)
+    if reason is not None:
+        raise ValueError(f"camera model {camera.model!r} cannot be rendered: {reason}")
+
+
+def canvas_margin_px(camera: Camera, margin: float) -> tuple[int, int]:
+    """(mx, my) pixels added on each side for full silhouettes."""
+    if not margin >= 0:
+        raise ValueError(f"amodal margin must be >= 0, got {margin}")
+    return int(round(margin * camera.width)), int(round(margin * camera.height))
+
+
+def pose_matrix(cam_from_world: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """cam_from_world as a (3, 4) float64 [R | t]; accepts (3, 4) or (4, 4)."""
+    matrix = np.asarray(cam_from_world, dtype=np.float64)
+    if matrix.shape == (4, 4):
+        matrix = matrix[:3]
+    if matrix.shape != (3, 4) or not np.isfinite(matrix).all():
+        raise ValueError(f"cam_from_world must be a finite 3x4 matrix, got shape {matrix.shape}")
+    return matrix
+
+
+def visible_counts(element_index: npt.NDArray[np.int32]) -> dict[int, int]:
+    """element -> pixel count of an index buffer (one bincount pass, no sort)."""
+    counts = np.bincount(element_index.ravel() + 1)[1:]
+    ids = np.flatnonzero(counts)
+    return {int(i): int(counts[i]) for i in ids}

@@ -1,0 +1,412 @@
+"""The default backend: an exact ray-cone z-buffer in numba, for every lens model.
+
+Each pixel centre's true ray d = (x, y, 1) comes from the camera model (`pixel_grid_rays`, computed once
+per camera); a pixel is inside a triangle (v0, v1, v2, camera frame) when d lies in the cone the
+triangle spans from the camera centre, i.e. the three signed volumes d . (v1 x v2), d . (v2 x v0),
+d . (v0 x v1) share the sign of det = v0 . (v1 x v2); its depth is z = det / sum of the three.
+That is the first surface along the pixel's own ray, so lens distortion is exact, and triangles that
+cross the camera plane need no clipping (only their bounding box is clipped, at NEAR_M).
+
+Which pixels a triangle can touch is found through a pyramid of tiles (8 x 8 pixels) that stores the
+bounding box of its pixel rays in the normalised image plane; the pyramid is built once per camera.
+Rows of tiles are split into bands rendered in parallel, each band writing only its own rows.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import numba
+import numpy as np
+import numpy.typing as npt
+
+from bimlabel_core.camera_models import Camera, cam_from_img, pixel_grid_rays
+from bimlabel_core.render.base import (
+    DEFAULT_AMODAL_MARGIN,
+    NEAR_M,
+    Rendering,
+    Scene,
+    canvas_margin_px,
+    check_renderable,
+    pose_matrix,
+    visible_counts,
+)
+
+TILE = 8
+_CAMERA_CACHE_SIZE = 4
+
+
+class _Rays:
+    """Pixel rays of one camera on a canvas of (canvas_h, canvas_w) pixels offset by (my, mx)."""
+
+    def __init__(self, camera: Camera, margin_px: tuple[int, int], image_grid: np.ndarray | None):
+        self.mx, self.my = margin_px
+        self.width, self.height = camera.width, camera.height
+        self.canvas_w, self.canvas_h = camera.width + 2 * self.mx, camera.height + 2 * self.my
+        self.tiles_h = -(-self.canvas_h // TILE)
+        self.tiles_w = -(-self.canvas_w // TILE)
+        if camera.is_pinhole:
+            fx, fy, cx, cy = _pinhole(camera)
+            self.mode = 0
+            self.affine = np.array([fx, fy, cx, cy], np.float64)
+            self.grid = np.zeros((1, 1, 2), np.float32)
+            self.corners = np.zeros((1, 1, 2), np.float64)
+        else:
+            self.mode = 1
+            self.affine = np.zeros(4, np.float64)
+            self.grid = image_grid
+            self.corners = np.zeros((1, 1, 2), np.float64)
+            if self.mx or self.my:
+                # Outside the image, rays are interpolated bilinearly between the exact rays of every
+                # 8th pixel (used only for full-silhouette counts; error far below a pixel).
+                rows = np.arange(self.tiles_h + 1) * TILE - self.my + 0.5
+                cols = np.arange(self.tiles_w + 1) * TILE - self.mx + 0.5
+                uu, vv = np.meshgrid(cols, rows)
+                pts = np.stack([uu.ravel(), vv.ravel()], axis=1)
+                self.corners = cam_from_img(camera, pts).reshape(len(rows), len(cols), 2)
+        bounds = _tile_bounds(self.mode, self.affine, self.grid, self.corners, self.canvas_h, self.canvas_w,
+                              self.mx, self.my, self.height, self.width, self.tiles_h, self.tiles_w)
+        self.nodes, self.level_info = _pyramid(bounds)
+
+
+def _pinhole(camera: Camera) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) of a camera without distortion."""
+    k = camera.calibration_matrix()
+    return float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])
+
+
+def _pyramid(bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Levels of (xmin, xmax, ymin, ymax) boxes, finest first, flattened; level_info rows are
+    (offset, rows, cols, tile rows per node)."""
+    levels, info, offset, span = [], [], 0, 1
+    level = bounds
+    while True:
+        rows, cols = level.shape[:2]
+        levels.append(level.reshape(-1, 4))
+        info.append((offset, rows, cols, span))
+        offset += rows * cols
+        if rows == 1 and cols == 1:
+            break
+        pr, pc = rows + rows % 2, cols + cols % 2
+        padded = np.empty((pr, pc, 4))
+        padded[..., 0::2], padded[..., 1::2] = np.inf, -np.inf
+        padded[:rows, :cols] = level
+        blocks = padded.reshape(pr // 2, 2, pc // 2, 2, 4)
+        level = np.empty((pr // 2, pc // 2, 4))
+        level[..., 0::2] = blocks[..., 0::2].min(axis=(1, 3))
+        level[..., 1::2] = blocks[..., 1::2].max(axis=(1, 3))
+        span *= 2
+    return np.concatenate(levels), np.array(info, np.int64)
+
+
+class NumbaRenderer:
+    """Exact z-buffer for every lens model; prepare once per scene, render per photo."""
+
+    def __init__(self, scene: Scene):
+        self.scene = scene
+        self.vertices = np.ascontiguousarray(scene.vertices_m, np.float64)
+        self.faces = np.ascontiguousarray(scene.faces, np.int64)
+        self.face_element = np.ascontiguousarray(scene.face_element, np.int32)
+        self.ranges = scene.element_ranges()
+        # one slot more, read for index -1 (empty pixel: priority never compared since depth is inf)
+        self.priority = np.append(scene.priorities(), np.int32(0)).astype(np.int32)
+        self._grids: OrderedDict = OrderedDict()
+        self._rays: OrderedDict = OrderedDict()
+        self.bands = max(1, numba.get_num_threads()) * 4
+
+    def _image_grid(self, camera: Camera) -> np.ndarray | None:
+        if camera.is_pinhole:
+            return None
+        return _cached(self._grids, camera, lambda: pixel_grid_rays(camera, (0, 0), np.float32))
+
+    def _camera_rays(self, camera: Camera, margin_px: tuple[int, int]) -> _Rays:
+        return _cached(self._rays, (camera, margin_px),
+                       lambda: _Rays(camera, margin_px, self._image_grid(camera)))
+
+    def _triangles(self, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        matrix = pose_matrix(cam_from_world)
+        vertices_cam = self.vertices @ matrix[:, :3].T + matrix[:, 3]
+        return _setup_triangles(vertices_cam, self.faces, NEAR_M)
+
+    def render(self, camera: Camera, cam_from_world: npt.ArrayLike) -> Rendering:
+        check_renderable(camera)
+        rays = self._camera_rays(camera, (0, 0))
+        tri, bbox = self._triangles(cam_from_world)
+        ranges = _tile_ranges(bbox, rays.nodes, rays.level_info)
+        order = np.argsort(tri[:, 10], kind="stable")
+        index = np.full((camera.height, camera.width), -1, np.int32)
+        depth = np.full((camera.height, camera.width), np.inf, np.float32)
+        _render_kernel(tri, bbox, ranges, order, self.face_element, self.priority, self.scene.tie_tolerance_m,
+                       rays.mode, rays.affine, rays.grid, rays.nodes,
+                       index, depth, min(self.bands, rays.tiles_h), NEAR_M)
+        return Rendering(index, depth, visible_counts(index))
+
+    def full_silhouette_px(self, camera: Camera, cam_from_world: npt.ArrayLike, elements: list[int],
+                           margin: float = DEFAULT_AMODAL_MARGIN) -> dict[int, int]:
+        check_renderable(camera)
+        rays = self._camera_rays(camera, canvas_margin_px(camera, margin))
+        tri, bbox = self._triangles(cam_from_world)
+        wanted = [e for e in sorted(set(int(e) for e in elements)) if e in self.ranges]
+        spans = np.array([self.ranges[e] for e in wanted], np.int64).reshape(-1, 2)
+        ranges = _tile_ranges(bbox, rays.nodes, rays.level_info)
+        counts = _silhouette_kernel(tri, bbox, ranges, spans, rays.mode, rays.affine, rays.grid, rays.corners,
+                                    rays.mx, rays.my, rays.height, rays.width, rays.canvas_h, rays.canvas_w,
+                                    rays.nodes, min(self.bands, rays.tiles_h), NEAR_M)
+        out = {int(e): 0 for e in elements}
+        out.update({e: int(c) for e, c in zip(wanted, counts, strict=True)})
+        return out
+
+
+def _cached(cache: OrderedDict, key, build):
+    if key in cache:
+        cache.move_to_end(key)
+        return cache[key]
+    value = cache[key] = build()
+    while len(cache) > _CAMERA_CACHE_SIZE:
+        cache.popitem(last=False)
+    return value
+
+
+@numba.njit(cache=True, inline="always")
+def _ray(mode, affine, grid, corners, r, c, mx, my, height, width):
+    """Normalised-plane ray (x/z, y/z) of canvas pixel (r, c); NaN where undefined."""
+    if mode == 0:
+        return (c - mx + 0.5 - affine[2]) / affine[0], (r - my + 0.5 - affine[3]) / affine[1]
+    ir, ic = r - my, c - mx
+    if 0 <= ir < height and 0 <= ic < width:
+        return np.float64(grid[ir, ic, 0]), np.float64(grid[ir, ic, 1])
+    i, j = r // TILE, c // TILE
+    a, b = (r - i * TILE) / TILE, (c - j * TILE) / TILE
+    x = ((1 - a) * ((1 - b) * corners[i, j, 0] + b * corners[i, j + 1, 0])
+         + a * ((1 - b) * corners[i + 1, j, 0] + b * corners[i + 1, j + 1, 0]))
+    y = ((1 - a) * ((1 - b) * corners[i, j, 1] + b * corners[i, j + 1, 1])
+         + a * ((1 - b) * corners[i + 1, j, 1] + b * corners[i + 1, j + 1, 1]))
+    return x, y
+
+
+@numba.njit(cache=True, parallel=True)
+def _tile_bounds(mode, affine, grid, corners, canvas_h, canvas_w, mx, my, height, width, tiles_h, tiles_w):
+    bounds = np.empty((tiles_h, tiles_w, 4))
+    for ti in numba.prange(tiles_h):
+        for tj in range(tiles_w):
+            x0, x1, y0, y1 = np.inf, -np.inf, np.inf, -np.inf
+            for r in range(ti * TILE, min((ti + 1) * TILE, canvas_h)):
+                for c in range(tj * TILE, min((tj + 1) * TILE, canvas_w)):
+                    x, y = _ray(mode, affine, grid, corners, r, c, mx, my, height, width)
+                    if np.isfinite(x) and np.isfinite(y):
+                        x0, x1, y0, y1 = min(x0, x), max(x1, x), min(y0, y), max(y1, y)
+            bounds[ti, tj, 0], bounds[ti, tj, 1], bounds[ti, tj, 2], bounds[ti, tj, 3] = x0, x1, y0, y1
+    return bounds
+
+
+@numba.njit(cache=True, parallel=True)
+def _setup_triangles(v, faces, near):
+    """Per face: oriented edge-cone normals c0, c1, c2, det and the nearest z in front of the camera
+    (11 floats), and the normalised-plane bounding box of the part in front of z = near
+    (xmin = inf when nothing is)."""
+    m = faces.shape[0]
+    tri = np.zeros((m, 11))
+    bbox = np.empty((m, 4))
+    for f in numba.prange(m):
+        bbox[f, 0], bbox[f, 1], bbox[f, 2], bbox[f, 3] = np.inf, -np.inf, np.inf, -np.inf
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        ax, ay, az = v[a, 0], v[a, 1], v[a, 2]
+        bx, by, bz = v[b, 0], v[b, 1], v[b, 2]
+        cx, cy, cz = v[c, 0], v[c, 1], v[c, 2]
+        if az < near and bz < near and cz < near:
+            continue
+        c0x, c0y, c0z = by * cz - bz * cy, bz * cx - bx * cz, bx * cy - by * cx  # b x c
+        det = ax * c0x + ay * c0y + az * c0z
+        if det == 0.0:
+            continue
+        c1x, c1y, c1z = cy * az - cz * ay, cz * ax - cx * az, cx * ay - cy * ax  # c x a
+        c2x, c2y, c2z = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx  # a x b
+        sign = 1.0 if det > 0 else -1.0
+        tri[f, 0], tri[f, 1], tri[f, 2] = sign * c0x, sign * c0y, sign * c0z
+        tri[f, 3], tri[f, 4], tri[f, 5] = sign * c1x, sign * c1y, sign * c1z
+        tri[f, 6], tri[f, 7], tri[f, 8] = sign * c2x, sign * c2y, sign * c2z
+        tri[f, 9] = sign * det
+        tri[f, 10] = max(near, min(az, min(bz, cz)))
+        x0, x1, y0, y1 = np.inf, -np.inf, np.inf, -np.inf
+        for k in range(3):  # clip the polygon a-b-c against z >= near, one edge at a time
+            p, q = faces[f, k], faces[f, (k + 1) % 3]
+            px, py, pz = v[p, 0], v[p, 1], v[p, 2]
+            qx, qy, qz = v[q, 0], v[q, 1], v[q, 2]
+            if pz >= near:
+                x0, x1 = min(x0, px / pz), max(x1, px / pz)
+                y0, y1 = min(y0, py / pz), max(y1, py / pz)
+            if (pz >= near) != (qz >= near):
+                t = (near - pz) / (qz - pz)
+                ix, iy = px + t * (qx - px), py + t * (qy - py)
+                x0, x1 = min(x0, ix / near), max(x1, ix / near)
+                y0, y1 = min(y0, iy / near), max(y1, iy / near)
+        bbox[f, 0], bbox[f, 1], bbox[f, 2], bbox[f, 3] = x0, x1, y0, y1
+    return tri, bbox
+
+
+@numba.njit(cache=True, inline="always")
+def _overlaps(nodes, n, bx0, bx1, by0, by1):
+    return not (nodes[n, 0] > bx1 or nodes[n, 1] < bx0 or nodes[n, 2] > by1 or nodes[n, 3] < by0)
+
+
+@numba.njit(cache=True, parallel=True)
+def _tile_ranges(bbox, nodes, level_info):
+    """Per face, the rectangle of tiles [r0, r1) x [c0, c1) whose ray boxes meet its box (a pyramid
+    descent from the root, once per face); r0 = r1 = 0 when none does."""
+    m = bbox.shape[0]
+    top = level_info.shape[0] - 1
+    ranges = np.zeros((m, 4), np.int64)
+    for f in numba.prange(m):
+        bx0, bx1, by0, by1 = bbox[f, 0], bbox[f, 1], bbox[f, 2], bbox[f, 3]
+        if bx0 > bx1:
+            continue
+        stack = np.empty((4 * top + 8, 3), np.int64)
+        stack[0, 0], stack[0, 1], stack[0, 2] = top, 0, 0
+        sp = 1
+        r0, r1, c0, c1 = 1 << 40, -1, 1 << 40, -1
+        while sp > 0:
+            sp -= 1
+            lv, i, j = stack[sp, 0], stack[sp, 1], stack[sp, 2]
+            offset, rows, cols = level_info[lv, 0], level_info[lv, 1], level_info[lv, 2]
+            if i >= rows or j >= cols or not _overlaps(nodes, offset + i * cols + j, bx0, bx1, by0, by1):
+                continue
+            span = level_info[lv, 3]
+            if i * span >= r0 and (i + 1) * span <= r1 and j * span >= c0 and (j + 1) * span <= c1:
+                continue  # already inside the rectangle found so far
+            if lv == 0:
+                r0, r1, c0, c1 = min(r0, i), max(r1, i + 1), min(c0, j), max(c1, j + 1)
+                continue
+            for di in range(2):
+                for dj in range(2):
+                    stack[sp, 0], stack[sp, 1], stack[sp, 2] = lv - 1, 2 * i + di, 2 * j + dj
+                    sp += 1
+        if r1 > r0:
+            ranges[f, 0], ranges[f, 1], ranges[f, 2], ranges[f, 3] = r0, r1, c0, c1
+    return ranges
+
+
+@numba.njit(cache=True, inline="always")
+def _tile_may_hit(nodes, n, t, bx0, bx1, by0, by1):
+    """False when tile n's ray box misses the face's box or lies outside one of its edge planes."""
+    x0, x1, y0, y1 = nodes[n, 0], nodes[n, 1], nodes[n, 2], nodes[n, 3]
+    if x0 > bx1 or x1 < bx0 or y0 > by1 or y1 < by0:
+        return False
+    for k in range(3):
+        a, b, c = t[3 * k], t[3 * k + 1], t[3 * k + 2]
+        if a * (x1 if a > 0 else x0) + b * (y1 if b > 0 else y0) + c < 0.0:
+            return False
+    return True
+
+
+@numba.njit(cache=True, parallel=True)
+def _render_kernel(tri, bbox, ranges, order, face_element, priority, tie_m, mode, affine, grid, nodes, index,
+                   depth, bands, near):
+    """Faces in `order` (nearest first); a tile whose farthest drawn depth is nearer than a face's
+    nearest point (less the tie tolerance) is skipped for that face (hierarchical z), which the exact
+    per-pixel test would reject anyway. A surface wins a pixel when it is nearer by more than tie_m,
+    or within tie_m and of better (lower) element priority, or of equal priority and nearer."""
+    height, width = index.shape
+    tiles_h, tiles_w = -(-height // TILE), -(-width // TILE)
+    for band in numba.prange(bands):
+        tr0, tr1 = band * tiles_h // bands, (band + 1) * tiles_h // bands
+        tile_far = np.full(((tr1 - tr0), tiles_w), np.inf)
+        for o in range(order.shape[0]):
+            f = order[o]
+            r0, r1 = max(ranges[f, 0], tr0), min(ranges[f, 1], tr1)
+            if r0 >= r1:
+                continue
+            t = tri[f]
+            element = face_element[f]
+            z_min = t[10]
+            bx0, bx1, by0, by1 = bbox[f, 0], bbox[f, 1], bbox[f, 2], bbox[f, 3]
+            for ti in range(r0, r1):
+                for tj in range(ranges[f, 2], ranges[f, 3]):
+                    if z_min > tile_far[ti - tr0, tj] + tie_m:
+                        continue
+                    if not _tile_may_hit(nodes, ti * tiles_w + tj, t, bx0, bx1, by0, by1):
+                        continue
+                    wrote = False
+                    for r in range(ti * TILE, min((ti + 1) * TILE, height)):
+                        for c in range(tj * TILE, min((tj + 1) * TILE, width)):
+                            x, y = _ray(mode, affine, grid, grid, r, c, 0, 0, height, width)
+                            w0 = t[0] * x + t[1] * y + t[2]
+                            w1 = t[3] * x + t[4] * y + t[5]
+                            w2 = t[6] * x + t[7] * y + t[8]
+                            if w0 >= 0.0 and w1 >= 0.0 and w2 >= 0.0:
+                                s = w0 + w1 + w2
+                                if s > 0.0:
+                                    z = t[9] / s
+                                    d = depth[r, c]
+                                    if z >= near and (z < d - tie_m or (z <= d + tie_m and (
+                                            priority[element] < priority[index[r, c]] or (
+                                                priority[element] == priority[index[r, c]] and z < d)))):
+                                        depth[r, c] = z
+                                        index[r, c] = element
+                                        wrote = True
+                    if wrote:
+                        far = 0.0
+                        for r in range(ti * TILE, min((ti + 1) * TILE, height)):
+                            for c in range(tj * TILE, min((tj + 1) * TILE, width)):
+                                far = max(far, np.float64(depth[r, c]))
+                        tile_far[ti - tr0, tj] = far
+
+
+@numba.njit(cache=True, inline="always")
+def _popcount(x):
+    x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
+    x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
+    x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return (x * np.uint64(0x0101010101010101)) >> np.uint64(56)
+
+
+@numba.njit(cache=True, parallel=True)
+def _silhouette_kernel(tri, bbox, ranges, spans, mode, affine, grid, corners, mx, my, height, width,
+                       canvas_h, canvas_w, nodes, bands, near):
+    """Pixels of each element's union of faces (no occlusion) on the canvas: one 64-bit mask per tile,
+    stamped with the element being counted, so no per-element image is ever allocated."""
+    tiles_h, tiles_w = -(-canvas_h // TILE), -(-canvas_w // TILE)
+    n_el = spans.shape[0]
+    counts = np.zeros((bands, n_el), np.int64)
+    for band in numba.prange(bands):
+        tr0, tr1 = band * tiles_h // bands, (band + 1) * tiles_h // bands
+        n_tiles = (tr1 - tr0) * tiles_w
+        stamp = np.full(n_tiles, -1, np.int64)
+        bits = np.zeros(n_tiles, np.uint64)
+        touched = np.empty(n_tiles, np.int64)
+        for e in range(n_el):
+            n_touched = 0
+            for f in range(spans[e, 0], spans[e, 1]):
+                r0, r1 = max(ranges[f, 0], tr0), min(ranges[f, 1], tr1)
+                if r0 >= r1:
+                    continue
+                t = tri[f]
+                bx0, bx1, by0, by1 = bbox[f, 0], bbox[f, 1], bbox[f, 2], bbox[f, 3]
+                for ti in range(r0, r1):
+                    for tj in range(ranges[f, 2], ranges[f, 3]):
+                        if not _tile_may_hit(nodes, ti * tiles_w + tj, t, bx0, bx1, by0, by1):
+                            continue
+                        mask = np.uint64(0)
+                        for r in range(ti * TILE, min((ti + 1) * TILE, canvas_h)):
+                            for c in range(tj * TILE, min((tj + 1) * TILE, canvas_w)):
+                                x, y = _ray(mode, affine, grid, corners, r, c, mx, my, height, width)
+                                w0 = t[0] * x + t[1] * y + t[2]
+                                w1 = t[3] * x + t[4] * y + t[5]
+                                w2 = t[6] * x + t[7] * y + t[8]
+                                if w0 >= 0.0 and w1 >= 0.0 and w2 >= 0.0:
+                                    s = w0 + w1 + w2
+                                    if s > 0.0 and t[9] / s >= near:
+                                        bit = (r - ti * TILE) * TILE + c - tj * TILE
+                                        mask |= np.uint64(1) << np.uint64(bit)
+                        if mask:
+                            slot = (ti - tr0) * tiles_w + tj
+                            if stamp[slot] != e:
+                                stamp[slot] = e
+                                bits[slot] = np.uint64(0)
+                                touched[n_touched] = slot
+                                n_touched += 1
+                            bits[slot] |= mask
+            total = 0
+            for k in range(n_touched):
+                total += _popcount(bits[touched[k]])
+            counts[band, e] = total
+    return counts.sum(axis=0)

@@ -1,0 +1,149 @@
+"""The reference backend: one Embree ray per pixel centre, along the ray the lens model gives.
+
+Slow and simple on purpose: the tests take it as the truth for the fast backends. Rays leave the camera
+centre in the world frame with direction R^T (x, y, 1), so Embree's hit distance is the z-depth.
+Depth ties follow the rule of base.TIE_TOLERANCE_M exactly: among the surfaces within the tolerance of
+the nearest, the best (lowest) priority wins, then the nearest of that priority. The candidates are found
+by descending a binary tree of Embree scenes over the priority ranks (built lazily, once per scene):
+a pixel goes to the better half whenever that half has a hit within the tolerance.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from bimlabel_core.camera_models import Camera, cam_from_img
+from bimlabel_core.render.base import (
+    DEFAULT_AMODAL_MARGIN,
+    NEAR_M,
+    Rendering,
+    Scene,
+    canvas_margin_px,
+    check_renderable,
+    pose_matrix,
+    visible_counts,
+)
+
+_DEVICE = None
+
+
+def _embree_scene(vertices: np.ndarray, faces: np.ndarray):
+    from embreex import rtcore_scene
+    from embreex.mesh_construction import TriangleMesh
+
+    global _DEVICE
+    if _DEVICE is None:
+        from embreex.rtcore import EmbreeDevice
+
+        _DEVICE = EmbreeDevice()  # one device for all scenes: a device per scene exhausts threads
+    scene = rtcore_scene.EmbreeScene(_DEVICE)
+    mesh = TriangleMesh(scene, np.ascontiguousarray(vertices[faces], np.float32))
+    return _Embree(scene, mesh)
+
+
+class _Embree:
+    """An Embree scene with the mesh it was built from, which must outlive it."""
+
+    def __init__(self, scene, mesh):
+        self.scene, self.mesh = scene, mesh
+
+    def run(self, origins, directions, **kwargs):
+        return self.scene.run(origins, directions, **kwargs)
+
+
+def _pixel_rays(camera: Camera, margin_px: tuple[int, int]) -> tuple[np.ndarray, tuple[int, int]]:
+    """(rows * cols, 3) camera-frame directions (x, y, 1) of every canvas pixel centre (NaN: none)."""
+    mx, my = margin_px
+    cols = np.arange(camera.width + 2 * mx) - mx + 0.5
+    rows = np.arange(camera.height + 2 * my) - my + 0.5
+    uu, vv = np.meshgrid(cols, rows)
+    xy = cam_from_img(camera, np.stack([uu.ravel(), vv.ravel()], axis=1))
+    return np.concatenate([xy, np.ones((len(xy), 1))], axis=1), (len(rows), len(cols))
+
+
+def _cast(scene, origin: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(primitive id or -1, depth along the direction) per ray; NaN directions and hits nearer than
+    NEAR_M (z) count as no hit."""
+    ok = np.isfinite(directions).all(axis=1)
+    prim = np.full(len(directions), -1, np.int64)
+    depth = np.full(len(directions), np.inf)
+    if ok.any():
+        origins = np.broadcast_to(origin.astype(np.float32), (int(ok.sum()), 3)).copy()
+        result = scene.run(origins, directions[ok].astype(np.float32), output=1, dists=None)
+        hit = (result["geomID"] >= 0) & (result["tfar"] >= NEAR_M)
+        prim[ok] = np.where(hit, result["primID"], -1)
+        depth[ok] = np.where(hit, result["tfar"], np.inf)
+    return prim, depth
+
+
+class ReferenceRenderer:
+    """One ray per pixel with Embree (embreex); scenes are built once, in the world frame."""
+
+    def __init__(self, scene: Scene):
+        self.scene = scene
+        self.ranges = scene.element_ranges()
+        self.vertices = scene.vertices_m.astype(np.float64)
+        rank = scene.priorities()[scene.face_element]
+        self._ranks, self._face_rank = np.unique(rank, return_inverse=True)
+        self._order = np.argsort(self._face_rank, kind="stable")
+        self._rank_start = np.searchsorted(self._face_rank[self._order], np.arange(len(self._ranks) + 1))
+        self._nodes: dict[tuple[int, int], object] = {}
+        self._element_scenes: dict[int, object] = {}
+
+    def _node(self, lo: int, hi: int):
+        """Embree scene of the faces whose priority rank index is in [lo, hi)."""
+        if (lo, hi) not in self._nodes:
+            faces = self._order[self._rank_start[lo]:self._rank_start[hi]]
+            self._nodes[(lo, hi)] = (faces, _embree_scene(self.vertices, self.scene.faces[faces]))
+        return self._nodes[(lo, hi)]
+
+    def _world_rays(self, camera: Camera, cam_from_world, margin_px=(0, 0)):
+        matrix = pose_matrix(cam_from_world)
+        rotation = matrix[:, :3]
+        centre = -rotation.T @ matrix[:, 3]
+        directions, shape = _pixel_rays(camera, margin_px)
+        return centre, directions @ rotation, shape  # rows of R^T d; |d_z| = 1 keeps depth = z
+
+    def render(self, camera: Camera, cam_from_world: npt.ArrayLike) -> Rendering:
+        check_renderable(camera)
+        centre, directions, shape = self._world_rays(camera, cam_from_world)
+        index = np.full(len(directions), -1, np.int64)
+        depth = np.full(len(directions), np.inf)
+        n_ranks = len(self._ranks)
+        if n_ranks:
+            prim, nearest = _cast(self._node(0, n_ranks)[1], centre, directions)
+            limit = nearest + self.scene.tie_tolerance_m
+            pending = [(0, n_ranks, np.flatnonzero(prim >= 0))]
+            while pending:
+                lo, hi, pixels = pending.pop()
+                if len(pixels) == 0:
+                    continue
+                faces, embree = self._node(lo, hi) if hi - lo == 1 else self._node(lo, (lo + hi) // 2)
+                p, d = _cast(embree, centre, directions[pixels])
+                inside = (p >= 0) & (d <= limit[pixels])
+                if hi - lo == 1:
+                    index[pixels[inside]] = self.scene.face_element[faces[p[inside]]]
+                    depth[pixels[inside]] = d[inside]
+                    continue
+                mid = (lo + hi) // 2
+                pending.append((lo, mid, pixels[inside]))
+                pending.append((mid, hi, pixels[~inside]))
+        index = index.astype(np.int32).reshape(shape)
+        return Rendering(index, depth.reshape(shape).astype(np.float32), visible_counts(index))
+
+    def full_silhouette_px(self, camera: Camera, cam_from_world: npt.ArrayLike, elements: list[int],
+                           margin: float = DEFAULT_AMODAL_MARGIN) -> dict[int, int]:
+        check_renderable(camera)
+        centre, directions, _ = self._world_rays(camera, cam_from_world, canvas_margin_px(camera, margin))
+        out = {}
+        for element in elements:
+            if element not in self.ranges:
+                out[element] = 0
+                continue
+            if element not in self._element_scenes:
+                start, end = self.ranges[element]
+                self._element_scenes[element] = _embree_scene(self.vertices, self.scene.faces[start:end])
+            prim, _ = _cast(self._element_scenes[element], centre, directions)
+            out[element] = int((prim >= 0).sum())
+        return out
