@@ -36,3 +36,7 @@ def schependomlaan_model(schependomlaan_files):
     from bimlabel_core.ifc_model import IngestSettings
 
     return load_model(schependomlaan_files, IngestSettings(), MODEL_CACHE)
+
+
+# the real Samba server fixture (tests/smb_server.py)
+from tests.smb_server import smb_server  # noqa: E402, F401

@@ -46,7 +46,8 @@ def orbit(center_m: npt.ArrayLike, radius_m: float, heights_m: list[float], per_
     return poses
 
 
-def interior_views(points_m: list, per_point: int, height_m: float = 1.6, pitch: float = 0.0) -> list[PoseArray]:
+def interior_views(points_m: list, per_point: int, height_m: float = 1.6,
+                   pitch: float = 0.0) -> list[PoseArray]:
     """Cameras standing at each (x, y) point at eye height, turning through per_point headings."""
     poses = []
     for x, y in points_m:
