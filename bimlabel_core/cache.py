@@ -32,6 +32,12 @@ def file_digest(paths: Iterable[str | Path], extra: str = "") -> str:
     return digest.hexdigest()
 
 
+def digest_of(value) -> str:
+    """SHA-256 of a JSON-serialisable value (keys sorted), for cache keys of small records."""
+    text = json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256((CACHE_VERSION + text).encode()).hexdigest()
+
+
 def write_atomically(folder: Path, writer: Callable[[Path], None]) -> Path:
     """Run writer(tmp_folder) then rename tmp_folder to folder; a reader never sees a partial folder."""
     folder.parent.mkdir(parents=True, exist_ok=True)

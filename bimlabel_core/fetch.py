@@ -408,3 +408,42 @@ def _relative_name(path: str, root: str, url: str) -> str:
     name = path[len(prefix):]
     _check_name(name, url)
     return name
+
+
+def fetch_location(url: str, dest: str | os.PathLike[str], storage_options: Mapping[str, Any] | None = None,
+                   retries: int = 3, backoff_s: Sequence[float] = DEFAULT_BACKOFF_S) -> Path:
+    """A remote file or folder (a model, a reconstruction, a table) copied to `dest` (atomically:
+    fetched beside it, then renamed); returned as is when `dest` is already complete from a run before.
+    """
+    import shutil
+    import time
+
+    import fsspec
+
+    dest = Path(dest)
+    if dest.exists():
+        return dest
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.part")
+    last: BaseException | None = None
+    for attempt in range(retries + 1):
+        try:
+            fs, path = fsspec.core.url_to_fs(url, skip_instance_cache=True, **dict(storage_options or {}))
+            if tmp.exists():
+                shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
+            if fs.isdir(path):
+                fs.get(path.rstrip("/") + "/", str(tmp), recursive=True)
+            elif fs.exists(path):
+                fs.get(path, str(tmp))
+            else:
+                raise ValueError(f"{redact_url(url)}: not found")
+            os.replace(tmp, dest)
+            return dest
+        except ValueError:
+            raise
+        except Exception as exc:  # network and protocol errors of any fsspec backend
+            last = exc
+            if attempt < retries:
+                time.sleep(backoff_s[min(attempt, len(backoff_s) - 1)])
+    raise ValueError(f"{redact_url(url)}: cannot fetch after {retries + 1} attempts: "
+                     f"{type(last).__name__}: {last}")

@@ -123,7 +123,7 @@ def frame_building(builder: ModelBuilder, bays: tuple[int, int] = (3, 2), bay_m:
     top = storeys * storey_m
     out["roof"].append(builder.box("IfcSlab", "Roof", (-0.4, -0.4, top - slab_t),
                                    (width + 0.8, depth + 0.8, slab_t), predefined_type="ROOF"))
-    for i in range(nx + 1):
+    for i in range(nx + 1):  # column formwork on the first floor, in front of the south columns
         out["formwork"].append(builder.box("IfcBuildingElementProxy", f"Formwork panel {i}",
-                                           (i * bay_m - 0.3, -0.9, top), (0.6, 0.05, 1.2)))
+                                           (i * bay_m - 0.35, -0.45, storey_m), (0.7, 0.05, 1.8)))
     return out

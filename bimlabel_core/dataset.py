@@ -1,0 +1,312 @@
+"""Dataset assembly: train/val/test splits, image placement, label PNGs, overlays, crops and a summary.
+
+Every file is written atomically (a temporary file in the same folder, then os.replace), and every
+output depends only on its inputs and the seed, so a rerun writes identical files.
+"""
+
+from __future__ import annotations
+
+import colorsys
+import filecmp
+import hashlib
+import os
+import secrets
+import shutil
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from bimlabel_core.coco import write_bytes_atomically
+from bimlabel_core.labels import ElementLabel, IndexBuffer, decode_box
+
+SPLITS = ("train", "val", "test")
+SplitBy = Literal["image", "observation"]
+AREA_RANGES = {"small": (0, 32**2), "medium": (32**2, 96**2), "large": (96**2, float("inf"))}
+"""COCO's area ranges, pixels (pycocotools COCOeval.Params.areaRng)."""
+SIDE_EDGES_PX = (0, 8, 16, 32, 64, 128, 256, 512, 1024, 2048)
+"""Edges of the histogram of sqrt(area), pixels; the last bin is open."""
+
+
+# --- splits -----------------------------------------------------------------------------------------
+
+def assign_splits(image_keys: Sequence[str], groups: Sequence[str] | None = None,
+                  ratios: tuple[float, float, float] = (0.8, 0.1, 0.1), seed: int = 0,
+                  split_by: SplitBy = "image") -> dict[str, str]:
+    """key -> "train" | "val" | "test", seeded and independent of the input order.
+
+    split_by="image" splits images one by one (groups are ignored); "observation" keeps each group
+    (e.g. the observation date of each image) in one split, and ratios count groups. Units are ordered
+    by a hash of (seed, unit), so adding images moves few others. Counts follow the ratios by largest
+    remainder; then, when there are at least as many units as splits with a positive ratio, each of
+    those gets one (3 images -> 1/1/1), and train always gets one when its ratio is positive.
+    """
+    keys = [str(k) for k in image_keys]
+    if len(set(keys)) != len(keys):
+        raise ValueError("image keys must be unique")
+    ratios_f = [float(r) for r in ratios]
+    if len(ratios_f) != 3 or min(ratios_f) < 0 or sum(ratios_f) <= 0:
+        raise ValueError(f"ratios must be three numbers >= 0 with a positive sum, got {ratios}")
+    if split_by == "image":
+        unit_of = {k: k for k in keys}
+    elif split_by == "observation":
+        if groups is None or len(groups) != len(keys):
+            raise ValueError("split_by='observation' needs one group per image key")
+        unit_of = {k: str(g) for k, g in zip(keys, groups, strict=True)}
+    else:
+        raise ValueError(f"split_by must be 'image' or 'observation', got {split_by!r}")
+    units = sorted(set(unit_of.values()), key=lambda u: (_hash(seed, u), u))
+    counts = split_counts(len(units), tuple(ratios_f))
+    split_of_unit: dict[str, str] = {}
+    position = 0
+    for split, count in zip(SPLITS, counts, strict=True):
+        for unit in units[position:position + count]:
+            split_of_unit[unit] = split
+        position += count
+    return {k: split_of_unit[unit_of[k]] for k in sorted(keys)}
+
+
+def split_counts(n: int, ratios: tuple[float, float, float]) -> tuple[int, int, int]:
+    """How many of n units go to train, val and test (see assign_splits)."""
+    if n <= 0:
+        return 0, 0, 0
+    total = sum(ratios)
+    ideal = [n * r / total for r in ratios]
+    counts = [int(np.floor(v)) for v in ideal]
+    by_remainder = sorted(range(3), key=lambda i: (-(ideal[i] - counts[i]), i))
+    for i in by_remainder[: n - sum(counts)]:
+        counts[i] += 1
+    positive = [i for i in range(3) if ratios[i] > 0]
+    wanted = positive if n >= len(positive) else positive[:1]  # train first
+    for i in wanted:
+        if counts[i] == 0:
+            donor = max(range(3), key=lambda j: (counts[j], -j))
+            counts[donor] -= 1
+            counts[i] += 1
+    return counts[0], counts[1], counts[2]
+
+
+def _hash(seed: int, unit: str) -> str:
+    return hashlib.sha256(f"{int(seed)}\0{unit}".encode()).hexdigest()
+
+
+# --- images -----------------------------------------------------------------------------------------
+
+def place_image(src: str | Path, dst: str | Path) -> Path:
+    """Put the photo src at dst: a hard link when both are on one file system, else a copy.
+
+    Atomic (linked or copied to a temporary name beside dst, then renamed) and idempotent: nothing
+    happens when dst already is src (same inode) or a copy with the same size, time and contents.
+    """
+    src, dst = Path(src), Path(dst)
+    if not src.is_file():
+        raise ValueError(f"{src}: no such image file")
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if dst.exists() and (os.path.samefile(src, dst) or filecmp.cmp(src, dst, shallow=True)):
+        return dst
+    tmp = dst.with_name(f".{dst.stem}.{secrets.token_hex(6)}.tmp{dst.suffix}")
+    try:
+        try:
+            os.link(src, tmp)
+        except OSError:  # another file system (EXDEV) or one without hard links
+            shutil.copy2(src, tmp)
+        os.replace(tmp, dst)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return dst
+
+
+def _lookup(element_index: IndexBuffer, table: npt.NDArray, what: str) -> npt.NDArray:
+    """table[element] per pixel, 0 where element_index < 0."""
+    index = np.asarray(element_index)
+    if index.ndim != 2:
+        raise ValueError(f"element_index must be 2-D, got shape {index.shape}")
+    top = int(index.max(initial=-1))
+    if top >= len(table):
+        raise ValueError(f"{what} has {len(table)} entries but the buffer holds element {top}")
+    padded = np.concatenate([np.zeros(1, table.dtype), table])
+    return padded[np.maximum(index, -1) + 1]
+
+
+def write_semantic_png(element_index: IndexBuffer, element_category_id: npt.ArrayLike,
+                       path: str | Path) -> Path:
+    """Category id per pixel as a PNG: 0 background (no element, or an unlabelled one).
+
+    element_category_id : (n_elements,) int, category id (>= 1) of each element index, 0 for elements
+    that are not labelled. The PNG is uint8 while ids fit (<= 255 categories), else uint16.
+    """
+    table = np.asarray(element_category_id, np.int64)
+    if table.ndim != 1 or (table.size and table.min() < 0) or (table.size and table.max() > 65535):
+        raise ValueError("element_category_id must be a 1-D array of ids in [0, 65535]")
+    dtype = np.uint8 if table.size == 0 or table.max() <= 255 else np.uint16
+    image = _lookup(element_index, table.astype(dtype), "element_category_id")
+    return _write_image(path, image, ".png")
+
+
+def write_instance_png(element_index: IndexBuffer, instance_ids: Mapping[int, int], path: str | Path) -> Path:
+    """Instance id per pixel as a 16-bit PNG: 0 background, else instance_ids[element].
+
+    Use the 1-based position of the element's annotation within the image's annotations (in id order)
+    so pixel value k is the k-th annotation; elements not in instance_ids (filtered out) are 0.
+    """
+    index = np.asarray(element_index)
+    top = max(int(index.max(initial=-1)), max(instance_ids, default=-1))
+    table = np.zeros(top + 1, np.uint16)
+    for element, instance in instance_ids.items():
+        if not 1 <= instance <= 65535 or element < 0:
+            raise ValueError(f"element {element}: instance id must be in 1..65535, got {instance}")
+        table[element] = instance
+    return _write_image(path, _lookup(index, table, "instance_ids"), ".png")
+
+
+def _write_image(path: str | Path, image: npt.NDArray, ext: str, params: Sequence[int] = ()) -> Path:
+    ok, encoded = cv2.imencode(ext, np.ascontiguousarray(image), list(params))
+    if not ok:
+        raise ValueError(f"{path}: OpenCV could not encode a {image.dtype} {image.shape} image as {ext}")
+    return write_bytes_atomically(path, encoded.tobytes())
+
+
+def _read_bgr(image_bgr_or_path: npt.NDArray[np.uint8] | str | Path) -> npt.NDArray[np.uint8]:
+    if isinstance(image_bgr_or_path, (str, Path)):
+        image = cv2.imread(str(image_bgr_or_path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise ValueError(f"{image_bgr_or_path}: not a readable image")
+        return image
+    image = np.asarray(image_bgr_or_path)
+    if image.ndim == 2:
+        image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"expected an (h, w, 3) uint8 BGR image, got {image.dtype} {image.shape}")
+    return image
+
+
+def _check_size(image: npt.NDArray, labels: Sequence[ElementLabel]) -> None:
+    for label in labels:
+        if label.size != image.shape[:2]:
+            raise ValueError(f"element {label.element}: label size {label.size} is not the image's "
+                             f"{image.shape[:2]}")
+
+
+def element_colour(element: int) -> tuple[int, int, int]:
+    """A bright BGR colour fixed by the element index (golden-ratio hues)."""
+    hue = (int(element) * 0.618033988749895) % 1.0
+    r, g, b = colorsys.hsv_to_rgb(hue, 0.85, 1.0)
+    return int(b * 255), int(g * 255), int(r * 255)
+
+
+def overlay_caption(category: str, ifc_guid: str, guid_chars: int = 6) -> str:
+    """'wall 2O2Fr$' : the category and the start of the GlobalId, as drawn on overlays."""
+    return f"{category} {ifc_guid[:guid_chars]}"
+
+
+def write_overlay_jpg(image_bgr_or_path: npt.NDArray[np.uint8] | str | Path, labels: Sequence[ElementLabel],
+                      names: Sequence[str], path: str | Path, alpha: float = 0.45, quality: int = 90) -> Path:
+    """A JPEG of the photo with each label's mask tinted (alpha), outlined and captioned with names[i]
+    (e.g. overlay_caption(category, guid)) at its box's top-left corner. Masks are decoded per box."""
+    image = _read_bgr(image_bgr_or_path).copy()
+    if len(names) != len(labels):
+        raise ValueError(f"{len(labels)} labels but {len(names)} names")
+    _check_size(image, labels)
+    thickness = max(1, round(max(image.shape[:2]) / 800))
+    font_scale = max(0.4, max(image.shape[:2]) / 2000)
+    for label in labels:
+        crop, x0, y0 = decode_box(label)
+        colour = np.array(element_colour(label.element), np.float32)
+        region = image[y0:y0 + crop.shape[0], x0:x0 + crop.shape[1]]
+        inside = crop.astype(bool)
+        region[inside] = (region[inside] * (1 - alpha) + colour * alpha).astype(np.uint8)
+        contours, _ = cv2.findContours(crop, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(image, contours, -1, tuple(int(c) for c in colour), thickness, offset=(x0, y0))
+    for label, name in zip(labels, names, strict=True):
+        x, y = label.bbox_xywh[:2]
+        (tw, th), base = cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, font_scale, thickness)
+        y_text = max(y, th + base)
+        cv2.rectangle(image, (x, y_text - th - base), (x + tw, y_text), (0, 0, 0), cv2.FILLED)
+        cv2.putText(image, name, (x, y_text - base), cv2.FONT_HERSHEY_SIMPLEX, font_scale,
+                    element_colour(label.element), thickness, cv2.LINE_AA)
+    return _write_image(path, image, ".jpg", (cv2.IMWRITE_JPEG_QUALITY, int(quality)))
+
+
+def write_crops(image_bgr_or_path: npt.NDArray[np.uint8] | str | Path, labels: Sequence[ElementLabel],
+                categories: Sequence[str], out_dir: str | Path, stem: str, keys: Sequence[str],
+                margin: float = 0.1, quality: int = 90) -> list[Path]:
+    """Write out_dir/crops/<category>/<stem>_<key>.jpg for each label: its box grown by margin x (w, h)
+    on each side, clipped to the photo (the photo's pixels, not masked). keys are per-label names such as
+    the GlobalId; '$' (legal in GlobalIds, awkward in shells) is written as '-'."""
+    image = _read_bgr(image_bgr_or_path)
+    if not len(labels) == len(categories) == len(keys):
+        raise ValueError(f"{len(labels)} labels, {len(categories)} categories, {len(keys)} keys: must match")
+    if margin < 0:
+        raise ValueError(f"margin must be >= 0, got {margin}")
+    _check_size(image, labels)
+    h, w = image.shape[:2]
+    written = []
+    for label, category, key in zip(labels, categories, keys, strict=True):
+        x, y, bw, bh = label.bbox_xywh
+        mx, my = round(margin * bw), round(margin * bh)
+        x0, y0, x1, y1 = max(0, x - mx), max(0, y - my), min(w, x + bw + mx), min(h, y + bh + my)
+        name = f"{stem}_{str(key).replace('$', '-')}.jpg"
+        path = Path(out_dir) / "crops" / category / name
+        jpeg = (cv2.IMWRITE_JPEG_QUALITY, int(quality))
+        written.append(_write_image(path, image[y0:y1, x0:x1], ".jpg", jpeg))
+    return written
+
+
+# --- summary ----------------------------------------------------------------------------------------
+
+def dataset_summary(coco_by_split: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """Counts of a written dataset: per split, images and labels; per category and split, labels and
+    images showing it; COCO area ranges; histograms of sqrt(area) (edges SIDE_EDGES_PX) and
+    visib_fract (tenths)."""
+    splits = [s for s in SPLITS if s in coco_by_split] + sorted(set(coco_by_split) - set(SPLITS))
+    names: dict[int, str] = {}
+    for split in splits:
+        for cat in coco_by_split[split].get("categories", []):
+            names.setdefault(cat["id"], cat["name"])
+    out: dict[str, Any] = {"splits": {}, "categories": {}}
+    for split in splits:
+        coco = coco_by_split[split]
+        anns = coco.get("annotations", [])
+        area = np.array([a["area"] for a in anns], float)
+        visib = np.array([a.get("visib_fract", 1.0) for a in anns], float)
+        out["splits"][split] = {
+            "images": len(coco.get("images", [])),
+            "images_with_labels": len({a["image_id"] for a in anns}),
+            "labels": len(anns),
+            "area_ranges": {name: int(((area >= lo) & (area < hi)).sum())
+                            for name, (lo, hi) in AREA_RANGES.items()},
+            "side_px_histogram": np.histogram(np.sqrt(area), [*SIDE_EDGES_PX, np.inf])[0].tolist(),
+            "visib_fract_histogram": np.histogram(visib, np.linspace(0, 1, 11))[0].tolist(),
+        }
+        for cat_id, name in sorted(names.items()):
+            of_cat = [a for a in anns if a["category_id"] == cat_id]
+            entry = out["categories"].setdefault(name, {"id": cat_id, "labels": {}, "images": {}})
+            entry["labels"][split] = len(of_cat)
+            entry["images"][split] = len({a["image_id"] for a in of_cat})
+    out["side_px_edges"] = list(SIDE_EDGES_PX)
+    out["empty_categories"] = [n for n, e in out["categories"].items() if sum(e["labels"].values()) == 0]
+    return out
+
+
+def summary_markdown(summary: Mapping[str, Any]) -> str:
+    """The summary as Markdown tables (splits, then categories)."""
+    splits = list(summary["splits"])
+    lines = ["| split | images | with labels | labels | small | medium | large |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    for split in splits:
+        s = summary["splits"][split]
+        r = s["area_ranges"]
+        lines.append(f"| {split} | {s['images']} | {s['images_with_labels']} | {s['labels']} | "
+                     f"{r['small']} | {r['medium']} | {r['large']} |")
+    lines += ["", "| id | category | " + " | ".join(f"{s} labels (images)" for s in splits) + " |",
+              "|---:|---|" + "---:|" * len(splits)]
+    for name, entry in summary["categories"].items():
+        cells = " | ".join(f"{entry['labels'][s]} ({entry['images'][s]})" for s in splits)
+        lines.append(f"| {entry['id']} | {name} | {cells} |")
+    if summary.get("empty_categories"):
+        lines += ["", "Categories without labels: " + ", ".join(summary["empty_categories"]) + "."]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,174 @@
+"""Label a batch of photos of one observation: render, extract labels, write PNGs, crops, overlays.
+
+A batch is described by a LabelJob of paths and small values (it travels to Prefect tasks and keys the
+cache); its output is a folder written atomically: records.json plus per-photo PNGs, so a rerun with
+the same inputs reads the folder instead of rendering.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from bimlabel_core.cache import digest_of, file_digest, read_cached_model, write_atomically
+from bimlabel_core.coco import LabelFilter
+from bimlabel_core.dataset import write_crops, write_instance_png, write_overlay_jpg, write_semantic_png
+from bimlabel_core.image_header import image_size, read_photo
+from bimlabel_core.labels import extract_labels
+from bimlabel_core.poses import read_camera_table
+from bimlabel_core.render.base import DEFAULT_AMODAL_MARGIN, TIE_TOLERANCE_M, Scene, get_renderer
+
+UNLABELLED_SEMANTIC = 255
+"""Semantic PNG value of pixels showing an element that is there but not labelled (built but not
+confirmed, unmapped, or filtered out): an 'ignore' index for training, not background (0)."""
+
+
+@dataclass(frozen=True)
+class LabelJob:
+    """One batch: which photos, from which model, poses and element states, with which settings."""
+
+    model_folder: str
+    """Cached model folder (cache.model_cache_folder): its name is a hash of the IFC files."""
+    states_path: str
+    """Parquet with per-element `exists` and `labelled`, rows in element order."""
+    cameras_path: str
+    """Camera table (poses.write_camera_table) of the observation, in the BIM frame."""
+    image_names: tuple[str, ...]
+    images_dir: str
+    observation_date: str
+    site: str
+    categories: tuple[str, ...]
+    """Label categories in id order (COCO id = position + 1)."""
+    backend: str = "numba"
+    min_visible_px: int = 100
+    min_visib_fract: float = 0.0
+    amodal_margin: float = DEFAULT_AMODAL_MARGIN
+    tie_tolerance_m: float = TIE_TOLERANCE_M
+    overlay_names: tuple[str, ...] = ()
+    """Photos of this batch that also get an overlay JPEG (the only ones decoded, with crops)."""
+    crops: bool = False
+    """Write a classification crop per label (decodes every photo)."""
+    crop_margin: float = 0.1
+
+    def cache_key(self) -> str:
+        """Hash of everything the output depends on (file contents, not their paths or mtimes)."""
+        fields = asdict(self)
+        for name in ("states_path", "cameras_path", "images_dir", "model_folder"):
+            fields.pop(name)
+        return digest_of({
+            "fields": fields, "model": Path(self.model_folder).name,
+            "states": file_digest([self.states_path]), "cameras": self._camera_rows(),
+        })
+
+    def _camera_rows(self) -> list:
+        wanted = set(self.image_names)
+        return [[p.name, p.camera.model, p.camera.width, p.camera.height, p.camera.params.tolist(),
+                 p.cam_from_world.tolist()] for p in read_camera_table(self.cameras_path) if p.name in wanted]
+
+
+_LOCK = threading.Lock()
+_MODELS: dict[str, object] = {}
+_RENDERERS: dict[tuple, object] = {}
+
+
+def _model(folder: str):
+    with _LOCK:
+        if folder not in _MODELS:
+            _MODELS[folder] = read_cached_model(Path(folder))
+        return _MODELS[folder]
+
+
+def _renderer(job: LabelJob, model, exists: np.ndarray):
+    """One renderer per (model, element states, backend) in this process: per-observation work
+    (scene, camera ray grids) is done once, not per batch or photo."""
+    key = (job.model_folder, file_digest([job.states_path]), job.backend, job.tie_tolerance_m)
+    with _LOCK:
+        if key not in _RENDERERS:
+            if len(_RENDERERS) >= 4:
+                _RENDERERS.pop(next(iter(_RENDERERS)))
+            scene = Scene.from_model(model, exists, tie_tolerance_m=job.tie_tolerance_m)
+            _RENDERERS[key] = get_renderer(job.backend, scene)
+        return _RENDERERS[key]
+
+
+def run_label_job(job: LabelJob, out_folder: Path) -> dict:
+    """Label the photos of `job` into out_folder (atomically); returns its records.json content."""
+    model = _model(job.model_folder)
+    states = pq.read_table(job.states_path)
+    exists = np.asarray(states.column("exists").to_numpy(zero_copy_only=False), bool)
+    labelled = np.asarray(states.column("labelled").to_numpy(zero_copy_only=False), bool)
+    if len(exists) != model.num_elements:
+        raise ValueError(f"{job.states_path}: {len(exists)} element states for {model.num_elements} elements")
+    renderer = _renderer(job, model, exists)
+    poses = {p.name: p for p in read_camera_table(job.cameras_path)}
+    category_of = model.column("category")
+    category_id = np.array([job.categories.index(c) + 1 if c in job.categories else 0 for c in category_of],
+                           np.int64)
+    labelled = labelled & (category_id > 0)
+    semantic_table = np.where(labelled, category_id, UNLABELLED_SEMANTIC).astype(np.int64)
+    guid, ifc_class = model.column("global_id"), model.column("ifc_class")
+    label_filter = LabelFilter(min_visible_px=job.min_visible_px, min_visib_fract=job.min_visib_fract)
+    records = {"images": [], "failed": []}
+
+    def write(tmp: Path) -> None:
+        for name in job.image_names:
+            try:
+                records["images"].append(_label_one(job, name, poses, renderer, labelled, semantic_table,
+                                                    category_of, guid, ifc_class, label_filter, tmp))
+            except ValueError as exc:
+                records["failed"].append([name, str(exc)])
+        (tmp / "records.json").write_text(json.dumps(records, sort_keys=True, separators=(",", ":")))
+
+    write_atomically(out_folder, write)
+    return records
+
+
+def _stem(name: str) -> str:
+    return name.rsplit(".", 1)[0]
+
+
+def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of, guid, ifc_class,
+               label_filter, tmp: Path) -> dict:
+    if name not in poses:
+        raise ValueError(f"{name}: no pose in {job.cameras_path}")
+    pose = poses[name]
+    photo = Path(job.images_dir) / name
+    width, height = image_size(photo)
+    if (width, height) != (pose.camera.width, pose.camera.height):
+        raise ValueError(f"{photo}: the photo is {width} x {height} px but its camera is "
+                         f"{pose.camera.width} x {pose.camera.height} px")
+    rendering = renderer.render(pose.camera, pose.cam_from_world)
+    labels = extract_labels(rendering.element_index)
+    wanted = [e for e in sorted(labels) if labelled[e]]
+    full = renderer.full_silhouette_px(pose.camera, pose.cam_from_world, wanted, job.amodal_margin) \
+        if wanted else {}
+    kept = sorted((e for e in wanted if label_filter.keeps(labels[e], full[e])), key=lambda e: guid[e])
+    stem = _stem(name)
+    table = semantic_table.copy()
+    filtered = np.setdiff1d(np.array(wanted, np.int64), np.array(kept, np.int64))
+    table[filtered] = UNLABELLED_SEMANTIC
+    write_semantic_png(rendering.element_index, table, tmp / "semantic" / f"{stem}.png")
+    write_instance_png(rendering.element_index, {e: k + 1 for k, e in enumerate(kept)},
+                       tmp / "instances" / f"{stem}.png")
+    chosen = [labels[e] for e in kept]
+    if name in job.overlay_names or job.crops:
+        image = read_photo(photo)
+        if name in job.overlay_names:
+            names = [f"{category_of[e]} {guid[e][:6]}" for e in kept]
+            write_overlay_jpg(image, chosen, names, tmp / "overlays" / f"{stem}.jpg")
+        if job.crops:
+            write_crops(image, chosen, [category_of[e] for e in kept], tmp, stem.replace("/", "__"),
+                        [guid[e] for e in kept], margin=job.crop_margin)
+    return {
+        "name": name, "width": width, "height": height,
+        "labels": [{"element": int(e), "ifc_guid": guid[e], "ifc_class": ifc_class[e],
+                    "category": category_of[e], "area_px": labels[e].area_px,
+                    "bbox_xywh": list(labels[e].bbox_xywh), "counts": labels[e].counts,
+                    "px_count_all": int(full[e])} for e in kept],
+        "visible_px": {guid[e]: int(c) for e, c in sorted(rendering.visible_px.items())},
+    }

@@ -1,0 +1,136 @@
+"""The demo site: a concrete frame with a 4D schedule, two observation dates, photos of what stands
+on each date, real SfM on them, and a truth site with the true poses to validate against."""
+
+from __future__ import annotations
+
+import csv
+import datetime as dt
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from bimlabel_core.camera_models import Camera
+from bimlabel_core.ifc_model import read_models
+from bimlabel_core.schedule import element_states, read_schedule_csv
+from bimlabel_core.synth.ifc_builder import ModelBuilder, frame_building
+from bimlabel_core.synth.photos import PhotoRenderer
+from bimlabel_core.synth.trajectory import camera_centre, orbit
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """Size of the demo: photos per date, image size, lens, and how control points are made."""
+
+    dates: tuple[str, ...] = ("2026-04-15", "2026-06-15")
+    width: int = 1280
+    height: int = 960
+    camera_model: str = "OPENCV"
+    camera_params: tuple[float, ...] = (1000.0, 1000.0, 640.0, 480.0, -0.08, 0.015, 0.0005, -0.0003)
+    photos_per_ring: int = 16
+    ring_heights_m: tuple[float, ...] = (1.8, 8.0)
+    radius_m: float = 18.0
+    gcp_noise_m: float = 0.02
+    """GPS-like noise on the camera centres used as control points, metres (1 sigma)."""
+    seed: int = 0
+
+
+def _phase(name: str) -> tuple[str, str]:
+    """(planned_start, planned_finish) of a frame_building element, by its name."""
+    if name.startswith("Formwork"):
+        return "2026-04-01", "2026-05-10"
+    if name == "Slab L1":
+        return "2026-03-10", "2026-04-01"
+    if name == "Roof":
+        return "2026-05-21", "2026-06-01"
+    if "1-" in name[:3] or name.startswith(("C1", "B1", "W1")):
+        return "2026-04-20", "2026-05-20"
+    return "2026-02-01", "2026-03-01"
+
+
+def make_demo_site(folder: str | Path, settings: DemoSettings = DemoSettings(), run_sfm: bool = True) -> dict:
+    """Write the demo site under folder; returns {"site": site.toml, "truth": truth.toml}."""
+    import pycolmap
+
+    folder = Path(folder)
+    builder = ModelBuilder.new()
+    frame_building(builder)
+    model_path = builder.write(folder / "model" / "frame.ifc")
+    model = read_models([model_path])
+    with open(folder / "schedule.csv", "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["GlobalId", "planned_start", "planned_finish", "name"])
+        for gid, name in zip(model.column("global_id"), model.column("name"), strict=True):
+            writer.writerow([gid, *_phase(name), name])
+    schedule = read_schedule_csv(folder / "schedule.csv")
+    camera = Camera(settings.camera_model, settings.width, settings.height, np.array(settings.camera_params))
+    (x0, y0, _), (x1, y1, _) = model.bbox_m()
+    centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0])
+    poses = orbit(centre, settings.radius_m, list(settings.ring_heights_m), settings.photos_per_ring,
+                  target_height_m=2.5)
+    rng = np.random.default_rng(settings.seed)
+    observations, truth_observations = [], []
+    for date in settings.dates:
+        states = element_states(model.column("global_id"), model.column("category"), dt.date.fromisoformat(date),
+                                schedule)
+        photos = PhotoRenderer(_subset(model, states.exists))
+        names = [f"{date}_{k:03d}.jpg" for k in range(len(poses))]
+        for name, pose in zip(names, poses, strict=True):
+            photos.write(camera, pose, folder / "photos" / date / name)
+        truth = _write_model(pycolmap, camera, names, poses, folder / "truth" / date)
+        truth_observations.append(_observation(date, truth, "\"identity\"", folder))
+        if run_sfm:
+            from bimlabel_core.synth.sfm import run_sfm as sfm
+
+            sparse = sfm(folder / "photos" / date, folder / "sfm" / date, camera)
+            gcp = _write_gcp(pycolmap, sparse, dict(zip(names, poses, strict=True)), folder / "sfm" / f"{date}_gcp.csv",
+                             settings.gcp_noise_m, rng)
+            observations.append(_observation(date, sparse, f'{{gcp = "{gcp.relative_to(folder)}"}}', folder))
+    site = _write_site(folder / "site.toml", "demo", observations or truth_observations)
+    truth_site = _write_site(folder / "truth.toml", "demo_truth", truth_observations)
+    return {"site": site, "truth": truth_site, "model": model_path}
+
+
+def _subset(model, keep: np.ndarray):
+    from bimlabel_core.ifc_model import BimModel
+
+    faces = keep[model.face_element]
+    return BimModel(model.elements, model.vertices_m, model.faces[faces], model.face_element[faces],
+                    model.source_files)
+
+
+def _write_model(pycolmap, camera: Camera, names: list[str], poses: list[np.ndarray], out: Path) -> Path:
+    reconstruction = pycolmap.Reconstruction()
+    cam = camera.to_pycolmap()
+    cam.camera_id = 1
+    reconstruction.add_camera_with_trivial_rig(cam)
+    for image_id, (name, pose) in enumerate(zip(names, poses, strict=True), start=1):
+        image = pycolmap.Image(name=name, camera_id=1, image_id=image_id)
+        reconstruction.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pose))
+    out.mkdir(parents=True, exist_ok=True)
+    reconstruction.write_text(str(out))
+    return out
+
+
+def _write_gcp(pycolmap, sparse: Path, true_poses: dict, path: Path, noise_m: float, rng) -> Path:
+    """Control points from the camera centres: SfM position vs the true one with GPS-like noise."""
+    reconstruction = pycolmap.Reconstruction(str(sparse))
+    with open(path, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["name", "x_sfm", "y_sfm", "z_sfm", "x_world", "y_world", "z_world"])
+        for image in sorted(reconstruction.images.values(), key=lambda i: i.name):
+            world = camera_centre(true_poses[image.name]) + rng.normal(0.0, noise_m, 3)
+            writer.writerow([image.name, *np.round(image.projection_center(), 6), *np.round(world, 6)])
+    return path
+
+
+def _observation(date: str, reconstruction: Path, registration: str, folder: Path) -> str:
+    return (f"[[observations]]\ndate = {date}\nimages = \"photos/{date}\"\n"
+            f"reconstruction = \"{reconstruction.relative_to(folder)}\"\nregistration = {registration}\n")
+
+
+def _write_site(path: Path, name: str, observations: list[str]) -> Path:
+    text = (f'name = "{name}"\nifc = ["model/frame.ifc"]\nschedule = "schedule.csv"\n\n'
+            "[labels]\nmin_visible_px = 100\n\n" + "\n".join(observations))
+    path.write_text(text)
+    return path

@@ -1,0 +1,122 @@
+"""The Prefect flows: a site flow, a subflow per observation, photo batches mapped as tasks.
+
+Pipeline: fetch photos -> load model -> poses -> select elements -> render and label batches ->
+write dataset -> report. Every step reads and writes paths and small records; big things go through
+the cache under OUT/<name>/cache, keyed by the hashes of their inputs, so a rerun with nothing
+changed renders nothing and writes byte-identical files.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from prefect import flow, get_run_logger, task
+from prefect.cache_policies import NO_CACHE
+from prefect.task_runners import ThreadPoolTaskRunner
+
+from bimlabel_core.categories import CategoryConfig, read_category_config
+from bimlabel_core.dataset_writer import DatasetSettings
+from bimlabel_core.ifc_model import IngestSettings
+from bimlabel_core.label_batch import LabelJob
+from bimlabel_core.schedule import load_schedule
+from bimlabel_core.site import Observation, Site, is_url, read_site
+from tasks.fetch import fetch_photos, list_photos, local_input
+from tasks.model import load_model_folder
+from tasks.poses import observation_cameras
+from tasks.render import label_batch
+from tasks.report import write_report
+from tasks.select import select_elements
+from tasks.write import write_site_dataset
+
+OVERLAYS_PER_OBSERVATION = 8
+
+
+@task(cache_policy=NO_CACHE, task_run_name="schedule")
+def site_schedule(schedule_path: str | None, ifc_paths: list[str]):
+    return load_schedule(schedule_path, ifc_paths)
+
+
+@flow(name="label-observation", flow_run_name="{site_name}-{date}",
+      task_runner=ThreadPoolTaskRunner(max_workers=4))
+def label_observation(site: Site, observation: Observation, site_name: str, date: str, model_folder: str,
+                      categories: tuple[str, ...], schedule, ifc_paths: list[str], site_out: str,
+                      backend: str, batch_size: int) -> dict:
+    """One observation: poses, element states, then photo batches (fetch overlapped with rendering)."""
+    cache = Path(site_out) / "cache"
+    folder = cache / "observations" / date
+    reconstruction = local_input(observation.reconstruction, site, cache, f"{date}-reconstruction")
+    cameras = observation_cameras(reconstruction, observation.registration.to_spec(), str(site.base_dir),
+                                  ifc_paths[0], str(folder), date)
+    as_built = local_input(observation.as_built, site, cache, f"{date}-as_built.csv") \
+        if observation.as_built else None
+    states = select_elements(model_folder, schedule, as_built, date, str(folder))
+    listed = {f.name: f for f in list_photos(observation.images, site)}
+    posed = cameras["images"]
+    missing = [[name, "photo missing on the image source"] for name in posed if name not in listed]
+    names = [name for name in posed if name in listed]
+    remote = is_url(observation.images)
+    images_dir = str(cache / "images" / date) if remote else observation.images
+    step = max(1, len(names) // OVERLAYS_PER_OBSERVATION)
+    overlays = set(names[::step][:OVERLAYS_PER_OBSERVATION])
+    futures = []
+    for start in range(0, len(names), batch_size):
+        batch = names[start:start + batch_size]
+        batch_name = f"{site_name}-{date}-{start // batch_size:04d}"
+        fetched = fetch_photos.submit([listed[n] for n in batch], observation.images, site, images_dir,
+                                      batch_name) if remote else None
+        job = LabelJob(model_folder=model_folder, states_path=states["states"], cameras_path=cameras["cameras"],
+                       image_names=tuple(batch), images_dir=images_dir, observation_date=date, site=site_name,
+                       categories=categories, backend=backend, min_visible_px=site.labels.min_visible_px,
+                       min_visib_fract=site.labels.min_visib_fract,
+                       overlay_names=tuple(n for n in batch if n in overlays))
+        futures.append(label_batch.submit(job, str(cache / "batches"), batch_name, fetched))
+    results = [f.result() for f in futures]
+    manifest = {
+        "date": date, "images_dir": images_dir, "batches": [r["folder"] for r in results],
+        "photos": len(posed), "labelled_photos": sum(r["images"] for r in results),
+        "labels": sum(r["labels"] for r in results),
+        "failed": missing + [f for r in results for f in r["failed"]],
+        "skipped": cameras["skipped"], "cached_batches": sum(r["cached"] for r in results),
+        "batches_total": len(results), "element_states": states["counts"],
+        "unscheduled_elements": states["unscheduled"],
+        "registration": json.loads((folder / "registration.json").read_text()),
+    }
+    tmp = folder / ".manifest.json.tmp"
+    tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+    tmp.replace(folder / "manifest.json")
+    return manifest
+
+
+@flow(name="label-site", flow_run_name="{site_file}")
+def label_site(site_file: str, out: str = "out", dates: list[str] | None = None, backend: str | None = None,
+               seed: int | None = None, batch_size: int | None = None) -> dict:
+    """Label a site: every observation, or only `dates`; the dataset always holds every observation
+    whose results are in the cache (so a rerun of one date keeps the others)."""
+    site = read_site(site_file)
+    site_out = Path(out) / site.name
+    cache = site_out / "cache"
+    config = read_category_config(site.categories) if site.categories else CategoryConfig()
+    ifc_paths = [local_input(p, site, cache, Path(p).name) for p in site.ifc]
+    model_folder = load_model_folder(ifc_paths, IngestSettings(categories=config), str(cache / "models"))
+    schedule_path = local_input(site.schedule, site, cache, "schedule.csv") if site.schedule else None
+    schedule = site_schedule(schedule_path, ifc_paths)
+    backend = backend or site.render.backend
+    batch_size = batch_size or site.render.batch_size
+    for observation in site.observations_for(dates):
+        date = observation.date.isoformat()
+        label_observation(site, observation, site.name, date, model_folder, config.categories, schedule, ifc_paths,
+                          str(site_out), backend, batch_size)
+    manifests = []
+    for observation in site.observations:
+        path = cache / "observations" / observation.date.isoformat() / "manifest.json"
+        if path.is_file():
+            manifests.append(json.loads(path.read_text()))
+    settings = DatasetSettings(categories=config.categories, ratios=site.split.ratios,
+                               split_by=site.split.split_by, seed=site.split.seed if seed is None else seed,
+                               segmentation_format=site.labels.segmentation_format)
+    summary = write_site_dataset(site.name, manifests, settings, str(site_out))
+    report = {"site": site.name, "dataset": summary,
+              "observations": [{**m, "batches": m["batches_total"]} for m in manifests]}
+    get_run_logger().info("site %s: %d observations written", site.name, len(manifests))
+    return write_report(report, str(site_out))

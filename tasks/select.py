@@ -1,0 +1,31 @@
+"""Which elements exist and which are labelled at an observation (thin wrapper over schedule)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pyarrow.parquet as pq
+from prefect import get_run_logger, task
+from prefect.cache_policies import NO_CACHE
+
+from bimlabel_core.as_built import read_as_built_csv
+from bimlabel_core.cache import read_cached_model
+from bimlabel_core.schedule import Schedule, element_states
+
+
+@task(cache_policy=NO_CACHE, task_run_name="select-{date}")
+def select_elements(model_folder: str, schedule: Schedule | None, as_built: str | None, date: str,
+                    folder: str) -> dict:
+    import datetime as dt
+
+    model = read_cached_model(Path(model_folder))
+    states = element_states(model.column("global_id"), model.column("category"), dt.date.fromisoformat(date),
+                            schedule, read_as_built_csv(as_built) if as_built else None)
+    path = Path(folder) / "states.parquet"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(".states.parquet.tmp")
+    pq.write_table(states.to_table(), tmp)
+    tmp.replace(path)
+    get_run_logger().info("%s: %d elements exist, %d labelled, %d unscheduled", date, int(states.exists.sum()),
+                          int(states.labelled.sum()), states.unscheduled)
+    return {"states": str(path), "counts": dict(states.counts), "unscheduled": states.unscheduled}

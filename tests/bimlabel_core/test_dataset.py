@@ -1,0 +1,306 @@
+"""Tests of bimlabel_core.dataset: splits, image placement, PNGs, overlays, crops, summary, and a small
+dataset written end to end and read back by pycocotools (COCOeval), Detectron2's rules and FiftyOne."""
+
+import errno
+import os
+import uuid
+from pathlib import Path
+
+import cv2
+import ifcopenshell.guid
+import numpy as np
+import pytest
+from pycocotools import mask as mask_utils
+from pycocotools.coco import COCO
+from pycocotools.cocoeval import COCOeval
+
+from bimlabel_core import coco, dataset
+from bimlabel_core.categories import DEFAULT_CATEGORIES
+from bimlabel_core.labels import extract_labels
+
+pytestmark = pytest.mark.filterwarnings("ignore:__array__ implementation:DeprecationWarning")
+
+H, W = 48, 64
+ELEMENTS = [  # (category, IFC class) of each element index
+    ("wall", "IfcWall"), ("column", "IfcColumn"), ("slab", "IfcSlab"), ("beam", "IfcBeam"),
+    ("wall", "IfcWallStandardCase"),
+]
+CATEGORY_ID = {name: i + 1 for i, name in enumerate(DEFAULT_CATEGORIES)}
+
+
+def _guid(element: int) -> str:
+    return ifcopenshell.guid.compress(uuid.UUID(int=element + 1000).hex)
+
+
+def _index_buffer(photo: int) -> np.ndarray:
+    """A wall with a window (a ring), a column in front splitting a second wall, a slab and a beam."""
+    rng = np.random.default_rng(photo)
+    index = np.full((H, W), -1, np.int32)
+    dx, dy = (int(v) for v in rng.integers(-4, 5, 2))
+    index[30 + dy:, :] = 2  # slab, touching the bottom border
+    index[5 + dy:30 + dy, 3 + dx:28 + dx] = 0  # wall ...
+    index[12 + dy:20 + dy, 10 + dx:18 + dx] = -1  # ... with a window
+    index[8 + dy:34 + dy, 34:60] = 4  # second wall ...
+    index[:, 44 + dx:49 + dx] = 1  # ... split by a column
+    index[0:4, :] = 3  # beam along the top
+    return index
+
+
+def _write_dataset(root: Path, seed: int = 0, segmentation_format="rle") -> dict[str, Path]:
+    """Four photos of two observations -> dataset/ with train/val/test, as a labelling run would."""
+    photos = root / "photos"
+    photos.mkdir(parents=True, exist_ok=True)
+    keys = [f"IMG_{i:04d}.jpg" for i in range(4)]
+    dates = ["2015-06-26", "2015-06-26", "2015-07-10", "2015-07-10"]
+    for i, key in enumerate(keys):
+        if not (photos / key).exists():
+            pixels = np.random.default_rng(100 + i).integers(0, 255, (H, W, 3), dtype=np.uint8)
+            cv2.imwrite(str(photos / key), pixels)
+    split_of = dataset.assign_splits(keys, dates, seed=seed)
+    categories = coco.category_records(DEFAULT_CATEGORIES)
+    category_of_element = np.array([CATEGORY_ID[c] for c, _ in ELEMENTS])
+    label_filter = coco.LabelFilter()
+    out = root / "dataset"
+    records: dict[str, tuple[list, list]] = {s: ([], []) for s in dataset.SPLITS}
+    ann_id = 0
+    for image_id, key in enumerate(sorted(keys), start=1):
+        i, split = keys.index(key), split_of[key]
+        index = _index_buffer(i)
+        images, anns = records[split]
+        images.append(coco.image_record(image_id, key, W, H, observation_date=dates[i], site="demo"))
+        instances = {}
+        for element, label in sorted(extract_labels(index).items()):
+            px_count_all = label.area_px + 40  # the renderer's full silhouette
+            if not label_filter.keeps(label, px_count_all):
+                continue
+            ann_id += 1
+            instances[element] = len(instances) + 1
+            anns.append(coco.annotation_record(
+                label, image_id=image_id, ann_id=ann_id, category_id=CATEGORY_ID[ELEMENTS[element][0]],
+                ifc_guid=_guid(element), ifc_class=ELEMENTS[element][1], px_count_all=px_count_all,
+                segmentation_format=segmentation_format))
+        dataset.place_image(photos / key, out / split / key)
+        stem = Path(key).stem
+        dataset.write_semantic_png(index, category_of_element, out / "semantic" / split / f"{stem}.png")
+        dataset.write_instance_png(index, instances, out / "instances" / split / f"{stem}.png")
+    paths = {}
+    for split, (images, anns) in records.items():
+        path = out / "annotations" / f"instances_{split}.json"
+        paths[split] = coco.write_coco(path, images, anns, categories)
+    return paths
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory) -> dict[str, Path]:
+    return _write_dataset(tmp_path_factory.mktemp("run"))
+
+
+def test_every_split_loads_in_pycocotools_with_its_images_in_place(written):
+    total = 0
+    for split, path in written.items():
+        api = COCO(str(path))
+        for image in api.loadImgs(api.getImgIds()):
+            photo = path.parents[1] / split / image["file_name"]
+            assert cv2.imread(str(photo)).shape == (image["height"], image["width"], 3)
+            assert image["observation_date"] and image["site"] == "demo"
+        total += len(api.getImgIds())
+    assert total == 4 and all(COCO(str(p)).getImgIds() for p in written.values())
+
+
+@pytest.mark.parametrize("iou_type", ["bbox", "segm"])
+def test_cocoeval_of_the_dataset_against_itself_gives_ap_1(written, iou_type):
+    for path in written.values():
+        gt = COCO(str(path))
+        if not gt.getAnnIds():
+            continue
+        key = "bbox" if iou_type == "bbox" else "segmentation"
+        results = [{"image_id": a["image_id"], "category_id": a["category_id"], key: a[key], "score": 1.0}
+                   for a in gt.loadAnns(gt.getAnnIds())]
+        evaluation = COCOeval(gt, gt.loadRes(results), iou_type)
+        evaluation.evaluate()
+        evaluation.accumulate()
+        evaluation.summarize()
+        assert evaluation.stats[0] == pytest.approx(1.0) and evaluation.stats[1] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("segmentation_format", ["rle", "polygon"])
+def test_the_dataset_follows_detectron2_conventions(tmp_path, segmentation_format):
+    paths = _write_dataset(tmp_path, segmentation_format=segmentation_format)
+    category_lists = []
+    for path in paths.values():
+        document = coco.read_coco(path)
+        ids = [c["id"] for c in document["categories"]]
+        assert ids == list(range(1, len(ids) + 1))
+        category_lists.append(document["categories"])
+        for ann in document["annotations"]:
+            assert "ignore" not in ann and ann["iscrowd"] == 0
+            assert ann["bbox"][2] > 0 and ann["bbox"][3] > 0
+            assert ann["category_id"] in ids
+            if segmentation_format == "polygon":
+                parts = ann["segmentation"]
+                assert parts and all(len(p) >= 6 and len(p) % 2 == 0 for p in parts)
+            else:
+                assert set(ann["segmentation"]) == {"size", "counts"}
+                assert isinstance(ann["segmentation"]["counts"], str)
+    assert all(c == category_lists[0] for c in category_lists)
+
+
+def test_an_occluded_wall_keeps_both_parts_and_the_ring_its_hole(written):
+    for path in written.values():
+        api = COCO(str(path))
+        for ann in api.loadAnns(api.getAnnIds()):
+            mask = mask_utils.decode(ann["segmentation"])
+            assert mask.sum() == ann["area"]
+            if ann["ifc_guid"] == _guid(4):
+                n_parts = cv2.connectedComponents(mask, connectivity=8)[0] - 1
+                assert n_parts == 2
+            if ann["ifc_guid"] == _guid(0):
+                x, y, w, h = (int(v) for v in ann["bbox"])
+                assert mask[y:y + h, x:x + w].min() == 0  # the window stays a hole
+
+
+def test_fiftyone_imports_every_split(written):
+    fo = pytest.importorskip("fiftyone", reason="fiftyone is optional; checked only where it is installed")
+    for split, path in written.items():
+        ds = fo.Dataset.from_dir(dataset_type=fo.types.COCODetectionDataset,
+                                 data_path=str(path.parents[1] / split), labels_path=str(path),
+                                 label_types=["detections", "segmentations"])
+        assert len(ds) == len(coco.read_coco(path)["images"])
+        ds.delete()
+
+
+def test_a_rerun_with_the_same_seed_writes_identical_files(tmp_path, written):
+    again = _write_dataset(tmp_path)
+    root_a, root_b = written["train"].parents[1], again["train"].parents[1]
+    files_a = sorted(p.relative_to(root_a) for p in root_a.rglob("*") if p.is_file())
+    files_b = sorted(p.relative_to(root_b) for p in root_b.rglob("*") if p.is_file())
+    assert files_a == files_b and files_a
+    for rel in files_a:
+        assert (root_a / rel).read_bytes() == (root_b / rel).read_bytes(), rel
+
+
+def test_a_different_seed_may_change_the_split():
+    keys = [f"IMG_{i:04d}.jpg" for i in range(20)]
+    base = dataset.assign_splits(keys, seed=0)
+    assert any(dataset.assign_splits(keys, seed=s) != base for s in range(1, 5))
+
+
+def test_splits_are_seeded_and_independent_of_input_order():
+    keys = [f"k{i}" for i in range(50)]
+    first = dataset.assign_splits(keys, seed=3)
+    assert dataset.assign_splits(keys[::-1], seed=3) == first
+    assert sorted(first) == sorted(keys)
+    counts = [list(first.values()).count(s) for s in dataset.SPLITS]
+    assert counts == [40, 5, 5]
+
+
+def test_an_observation_split_keeps_each_group_together():
+    keys = [f"k{i}" for i in range(30)]
+    groups = [f"2015-06-{i % 6 + 10}" for i in range(30)]
+    split_of = dataset.assign_splits(keys, groups, ratios=(0.5, 0.25, 0.25), split_by="observation")
+    for group in set(groups):
+        assert len({split_of[k] for k, g in zip(keys, groups, strict=True) if g == group}) == 1
+    with pytest.raises(ValueError, match="group"):
+        dataset.assign_splits(keys, None, split_by="observation")
+
+
+@pytest.mark.parametrize(("n", "expected"), [(0, (0, 0, 0)), (1, (1, 0, 0)), (2, (2, 0, 0)), (3, (1, 1, 1)),
+                                             (4, (2, 1, 1)), (10, (8, 1, 1)), (11, (9, 1, 1))])
+def test_tiny_datasets_still_get_a_train_image_and_then_one_per_split(n, expected):
+    assert dataset.split_counts(n, (0.8, 0.1, 0.1)) == expected
+    assert dataset.split_counts(n, (1.0, 0.0, 0.0)) == (n, 0, 0)
+
+
+def test_bad_split_arguments_are_rejected():
+    with pytest.raises(ValueError, match="unique"):
+        dataset.assign_splits(["a", "a"])
+    with pytest.raises(ValueError, match="ratios"):
+        dataset.assign_splits(["a"], ratios=(0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="split_by"):
+        dataset.assign_splits(["a"], split_by="date")
+
+
+def test_place_image_hard_links_on_one_file_system_and_is_idempotent(tmp_path):
+    src = tmp_path / "photo.jpg"
+    src.write_bytes(b"jpeg")
+    dst = dataset.place_image(src, tmp_path / "train" / "photo.jpg")
+    assert os.path.samefile(src, dst)
+    assert dataset.place_image(src, dst) == dst
+    assert sorted(p.name for p in dst.parent.iterdir()) == ["photo.jpg"]
+
+
+def test_place_image_copies_across_file_systems(tmp_path, monkeypatch):
+    def no_link(*_):
+        raise OSError(errno.EXDEV, "cross-device link")
+
+    monkeypatch.setattr(os, "link", no_link)
+    src = tmp_path / "photo.jpg"
+    src.write_bytes(b"jpeg")
+    dst = dataset.place_image(src, tmp_path / "val" / "photo.jpg")
+    assert not os.path.samefile(src, dst) and dst.read_bytes() == b"jpeg"
+    stat = dst.stat()
+    dataset.place_image(src, dst)
+    assert dst.stat().st_ino == stat.st_ino  # unchanged copy kept
+    src.write_bytes(b"new jpeg")
+    assert dataset.place_image(src, dst).read_bytes() == b"new jpeg"
+    with pytest.raises(ValueError, match="no such"):
+        dataset.place_image(tmp_path / "missing.jpg", dst)
+
+
+def test_semantic_png_holds_category_ids_and_0_for_background(tmp_path):
+    index = _index_buffer(0)
+    table = np.array([2, 1, 3, 0, 2])  # element 3 is not labelled
+    path = dataset.write_semantic_png(index, table, tmp_path / "s.png")
+    png = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    assert png.dtype == np.uint8
+    np.testing.assert_array_equal(png, np.where(index >= 0, np.r_[table, 0][index], 0))
+    wide = dataset.write_semantic_png(index, table + 300, tmp_path / "w.png")
+    assert cv2.imread(str(wide), cv2.IMREAD_UNCHANGED).dtype == np.uint16
+    with pytest.raises(ValueError, match="entries"):
+        dataset.write_semantic_png(index, table[:2], tmp_path / "x.png")
+
+
+def test_instance_png_numbers_the_annotations_of_the_image(tmp_path):
+    index = _index_buffer(1)
+    path = dataset.write_instance_png(index, {0: 1, 2: 2, 4: 3}, tmp_path / "i.png")
+    png = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    assert png.dtype == np.uint16
+    expected = np.select([index == 0, index == 2, index == 4], [1, 2, 3], 0)
+    np.testing.assert_array_equal(png, expected)
+    with pytest.raises(ValueError, match="instance id"):
+        dataset.write_instance_png(index, {0: 0}, tmp_path / "bad.png")
+
+
+def test_overlay_and_crops_are_written_per_label(tmp_path):
+    index = _index_buffer(2)
+    labels = list(extract_labels(index).values())
+    photo = np.full((H, W, 3), 128, np.uint8)
+    names = [dataset.overlay_caption(ELEMENTS[lb.element][0], _guid(lb.element)) for lb in labels]
+    overlay = dataset.write_overlay_jpg(photo, labels, names, tmp_path / "overlay" / "o.jpg")
+    drawn = cv2.imread(str(overlay))
+    assert drawn.shape == (H, W, 3) and np.abs(drawn.astype(int) - 128).max() > 40
+    categories = [ELEMENTS[lb.element][0] for lb in labels]
+    crops = dataset.write_crops(photo, labels, categories, tmp_path, "IMG_0002",
+                                [_guid(lb.element) for lb in labels], margin=0.1)
+    assert len(crops) == len(labels)
+    for path, label in zip(crops, labels, strict=True):
+        assert path.parent == tmp_path / "crops" / ELEMENTS[label.element][0] and "$" not in path.name
+        crop = cv2.imread(str(path))
+        x, y, w, h = label.bbox_xywh
+        assert w <= crop.shape[1] <= w + 2 * round(0.1 * w) and h <= crop.shape[0] <= h + 2 * round(0.1 * h)
+    with pytest.raises(ValueError, match="size"):
+        dataset.write_overlay_jpg(np.zeros((5, 5, 3), np.uint8), labels, names, tmp_path / "x.jpg")
+
+
+def test_the_summary_counts_images_and_labels_per_split_and_category(written):
+    documents = {split: coco.read_coco(path) for split, path in written.items()}
+    summary = dataset.dataset_summary(documents)
+    assert sum(s["images"] for s in summary["splits"].values()) == 4
+    n_labels = sum(len(d["annotations"]) for d in documents.values())
+    assert sum(s["labels"] for s in summary["splits"].values()) == n_labels
+    assert sum(sum(s["side_px_histogram"]) for s in summary["splits"].values()) == n_labels
+    assert sum(sum(e["labels"].values()) for e in summary["categories"].values()) == n_labels
+    assert list(summary["categories"]) == list(DEFAULT_CATEGORIES)
+    assert "roof" in summary["empty_categories"] and "wall" not in summary["empty_categories"]
+    text = dataset.summary_markdown(summary)
+    assert text.startswith("| split |") and "| 2 | wall |" in text
