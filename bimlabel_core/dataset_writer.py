@@ -105,3 +105,18 @@ def _swap(new: Path, final: Path) -> None:
         os.replace(final, old)
     os.replace(new, final)
     shutil.rmtree(old, ignore_errors=True)
+
+
+def read_dataset(dataset_dir: str | Path) -> dict:
+    """All splits of a written dataset as one COCO dict (ids are unique across splits already)."""
+    dataset_dir = Path(dataset_dir)
+    merged: dict = {"images": [], "annotations": [], "categories": []}
+    for split in SPLITS:
+        path = dataset_dir / "annotations" / f"instances_{split}.json"
+        if not path.is_file():
+            raise ValueError(f"{path}: missing (not a bimlabel dataset?)")
+        document = json.loads(path.read_text())
+        merged["images"] += document["images"]
+        merged["annotations"] += document["annotations"]
+        merged["categories"] = document["categories"]
+    return merged

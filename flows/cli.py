@@ -22,9 +22,11 @@ def build_parser() -> argparse.ArgumentParser:
     label.add_argument("--out", type=Path, default=Path("out"), help="output root (default: ./out)")
     label.add_argument("--date", action="append", default=[], metavar="YYYY-MM-DD",
                        help="only this observation date (repeatable)")
-    label.add_argument("--backend", default="numba", help="renderer: numba (default), opengl, reference")
-    label.add_argument("--seed", type=int, default=0, help="seed of the train/val/test split")
-    label.add_argument("--quiet", action="store_true", help="no progress output")
+    label.add_argument("--backend", default=None,
+                       help="renderer: numba (default), reference, opengl; overrides the site file's [render]")
+    label.add_argument("--seed", type=int, default=None, help="seed of the split (default: the site file's, 0)")
+    label.add_argument("--batch-size", type=int, default=None, help="photos per render task (default 16)")
+    label.add_argument("--quiet", action="store_true", help="only warnings and the final summary")
 
     validate = commands.add_parser("validate", help="compare auto labels with manual COCO labels")
     validate.add_argument("auto", type=Path, help="COCO json of the automatic labels")
@@ -67,7 +69,25 @@ def _inspect(args: argparse.Namespace) -> int:
 
 
 def _label(args: argparse.Namespace) -> int:
-    raise ValueError("the labelling flow is not available in this version")
+    from flows.runtime import check_site_inputs, configure_prefect
+
+    site = check_site_inputs(args.site, args.date or None, args.backend)
+    configure_prefect(quiet=args.quiet)
+    from flows.label_site import label_site
+
+    report = label_site(str(site.path), out=str(args.out.absolute()), dates=args.date or None,
+                        backend=args.backend, seed=args.seed, batch_size=args.batch_size)
+    return _print_report(report, args.out / site.name)
+
+
+def _print_report(report: dict, site_out: Path) -> int:
+    failed = [(obs["date"], name, reason) for obs in report["observations"] for name, reason in obs["failed"]]
+    photos = sum(obs["labelled_photos"] for obs in report["observations"])
+    labels = sum(obs["labels"] for obs in report["observations"])
+    print(f"{report['site']}: {photos} photos labelled, {labels} labels, {len(failed)} failed -> {site_out}")
+    for date, name, reason in failed:
+        print(f"  failed {date} {name}: {reason}")
+    return EXIT_PARTIAL if failed else EXIT_OK
 
 
 def _validate(args: argparse.Namespace) -> int:
@@ -75,7 +95,17 @@ def _validate(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    raise ValueError("the demo is not available in this version")
+    from flows.runtime import configure_prefect
+
+    configure_prefect(quiet=True)
+    from flows.demo import run_demo
+
+    report, summary = run_demo(args.out)
+    code = _print_report(report, args.out / report["site"])
+    print(f"validation against the true poses: {summary['count']} labels, p_o mean {summary['p_o_mean']:.4f} "
+          f"(min {summary['p_o_min']:.4f}), IoU mean {summary['iou_mean']:.4f}")
+    print(f"written: {args.out / report['site'] / 'report' / 'validation.json'}")
+    return code
 
 
 def _quiet_ifcopenshell() -> None:

@@ -1,0 +1,30 @@
+"""`bimlabel demo`: make the sample site, run SfM on its photos, label them, validate against the truth."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def run_demo(out: Path, quiet: bool = False) -> tuple[dict, dict]:
+    """Returns (the labelling report of the SfM site, the validation summary); writes
+    OUT/demo/report/validation.json. The generated site is reused when OUT/demo-site is complete."""
+    from bimlabel_core.dataset_writer import read_dataset
+    from bimlabel_core.synth.demo_site import make_demo_site
+    from bimlabel_core.validate import validate_labels
+    from bimlabel_core.validation_report import write_validation_report
+    from flows.label_site import label_site
+
+    out = out.absolute()
+    site_dir = out / "demo-site"
+    if not (site_dir / "site.toml").is_file() or not (site_dir / "truth.toml").is_file():
+        make_demo_site(site_dir)
+    truth = label_site(str(site_dir / "truth.toml"), out=str(out))
+    report = label_site(str(site_dir / "site.toml"), out=str(out))
+    auto = read_dataset(out / report["site"] / "dataset")
+    manual = read_dataset(out / truth["site"] / "dataset")
+    result = validate_labels(auto, manual)
+    folder = out / report["site"] / "report"
+    write_validation_report(result, folder)
+    summary = json.loads((folder / "validation.json").read_text())
+    return report, summary.get("summary", summary)

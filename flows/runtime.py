@@ -1,0 +1,46 @@
+"""What the command line does before a flow runs: check the site's inputs, configure Prefect."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def configure_prefect(quiet: bool = False) -> None:
+    """Settings for a local run, set before Prefect is imported (a user's own environment wins)."""
+    defaults = {
+        "PREFECT_SERVER_ANALYTICS_ENABLED": "false",  # no telemetry calls from a closed network
+        "PREFECT_LOGGING_LEVEL": "WARNING" if quiet else "INFO",
+        "PREFECT_SERVER_LOGGING_LEVEL": "WARNING",
+    }
+    for key, value in defaults.items():
+        os.environ.setdefault(key, value)
+
+
+def check_site_inputs(site_file: Path, dates: list[str] | None, backend: str | None):
+    """The site file, validated, with every local input it names present; ValueError (exit 2, nothing
+    written) naming the file and the problem otherwise. Remote inputs are checked when fetched."""
+    from bimlabel_core.render.base import BACKENDS
+    from bimlabel_core.site import is_url, read_site
+
+    site = read_site(site_file)
+    if backend is not None and backend not in BACKENDS:
+        raise ValueError(f"renderer backend {backend!r} is not known (choose from {', '.join(BACKENDS)})")
+    observations = site.observations_for(dates)
+    local = [("ifc", p) for p in site.ifc]
+    local += [("schedule", site.schedule), ("categories", site.categories)]
+    for obs in observations:
+        key = f"observations[{obs.date.isoformat()}]"
+        local += [(f"{key}.images", obs.images), (f"{key}.reconstruction", obs.reconstruction),
+                  (f"{key}.as_built", obs.as_built), (f"{key}.registration.gcp", obs.registration.gcp)]
+    for key, location in local:
+        if location and not is_url(location) and not Path(location).exists():
+            raise ValueError(f"{site.path}: {key}: {location} does not exist")
+    remote = [obs.images for obs in observations if is_url(obs.images)]
+    if remote:  # a wrong password or an unreachable NAS ends here, in one line, before any output
+        from bimlabel_core.fetch import list_images, storage_options_for
+
+        for url in remote:
+            if not list_images(url, storage_options_for(url, site)):
+                raise ValueError(f"{site.path}: {url}: no photos there")
+    return site

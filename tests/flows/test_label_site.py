@@ -1,0 +1,128 @@
+"""The labelling flow through the command line: a real Prefect run on a generated site, reruns, faults."""
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from pycocotools.coco import COCO
+
+from bimlabel_core.synth.demo_site import DemoSettings, make_demo_site
+
+SMALL = DemoSettings(photos_per_ring=4, width=640, height=480,
+                     camera_params=(500.0, 500.0, 320.0, 240.0, -0.08, 0.015, 0.0005, -0.0003))
+CONTRACT_ANNOTATION_FIELDS = {"id", "image_id", "category_id", "segmentation", "area", "bbox", "iscrowd",
+                              "ifc_guid", "ifc_class", "visib_fract", "px_count_visib", "px_count_all"}
+
+
+@pytest.fixture(scope="session")
+def truth_site(tmp_path_factory) -> Path:
+    """The demo site with its true poses (no SfM): 2 dates x 8 photos of 640 x 480."""
+    folder = tmp_path_factory.mktemp("site")
+    return make_demo_site(folder, SMALL, run_sfm=False)["truth"]
+
+
+def bimlabel(*args, env=None, timeout=600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "flows.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, **(env or {})})
+
+
+def tree_digest(folder: Path) -> dict[str, str]:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="session")
+def clean_run(truth_site, tmp_path_factory):
+    out = tmp_path_factory.mktemp("out")
+    start = time.perf_counter()
+    result = bimlabel("label", truth_site, "--out", out, "--quiet")
+    return out, result, time.perf_counter() - start
+
+
+def test_label_writes_coco_splits_every_framework_loads(clean_run):
+    out, result, _ = clean_run
+    assert result.returncode == 0, result.stderr
+    dataset = out / "demo_truth" / "dataset"
+    ids = set()
+    total = 0
+    for split in ("train", "val", "test"):
+        coco = COCO(str(dataset / "annotations" / f"instances_{split}.json"))
+        ids.add(tuple((c["id"], c["name"]) for c in coco.dataset["categories"]))
+        for image in coco.dataset["images"]:
+            assert {"observation_date", "site"} <= set(image)
+            assert (dataset / split / image["file_name"]).is_file()
+        for ann in coco.dataset["annotations"]:
+            assert CONTRACT_ANNOTATION_FIELDS <= set(ann)
+            assert len(ann["ifc_guid"]) == 22 and 0 < ann["visib_fract"] <= 1
+        total += len(coco.dataset["annotations"])
+    assert len(ids) == 1 and total > 100
+
+
+def test_elements_not_yet_built_are_not_labelled(clean_run, truth_site):
+    out, _, _ = clean_run
+    dataset = out / "demo_truth" / "dataset"
+    by_date: dict[str, set] = {}
+    for split in ("train", "val", "test"):
+        document = json.loads((dataset / "annotations" / f"instances_{split}.json").read_text())
+        dates = {i["id"]: i["observation_date"] for i in document["images"]}
+        for ann in document["annotations"]:
+            by_date.setdefault(dates[ann["image_id"]], set()).add(ann["category_id"])
+    names = {c["id"]: c["name"] for c in document["categories"]}
+    assert names[4] == "roof"
+    assert 4 not in by_date["2026-04-15"] and 4 in by_date["2026-06-15"]  # roof due 2026-06-01
+    assert 7 in by_date["2026-04-15"] and 7 not in by_date["2026-06-15"]  # formwork 04-01 .. 05-10
+
+
+def test_a_rerun_with_nothing_changed_is_byte_identical(clean_run, truth_site):
+    out, _, _ = clean_run
+    before = tree_digest(out / "demo_truth" / "dataset")
+    result = bimlabel("label", truth_site, "--out", out, "--quiet")
+    assert result.returncode == 0, result.stderr
+    assert tree_digest(out / "demo_truth" / "dataset") == before
+    report = json.loads((out / "demo_truth" / "report" / "run.json").read_text())
+    assert all(o["cached_batches"] == o["batches"] for o in report["observations"])
+
+
+def test_a_corrupt_photo_fails_alone_with_exit_code_1(truth_site, tmp_path):
+    site_dir = tmp_path / "site"
+    shutil.copytree(truth_site.parent, site_dir)
+    photo = sorted((site_dir / "photos" / "2026-04-15").glob("*.jpg"))[2]
+    photo.write_bytes(photo.read_bytes()[:2000])
+    result = bimlabel("label", site_dir / "truth.toml", "--out", tmp_path / "out", "--quiet")
+    assert result.returncode == 1, result.stderr
+    assert photo.name in result.stdout and "truncated" in result.stdout
+    document = json.loads((tmp_path / "out" / "demo_truth" / "dataset" / "annotations" / "instances_train.json")
+                          .read_text())
+    names = {i["file_name"] for i in document["images"]}
+    assert f"2026-04-15/{photo.name}" not in names and len(names) >= 10
+
+
+def test_bad_site_file_exits_2_and_writes_nothing(tmp_path):
+    site = tmp_path / "site.toml"
+    site.write_text('name = "Bad Name"\nifc = ["m.ifc"]\n')
+    result = bimlabel("label", site, "--out", tmp_path / "out")
+    assert result.returncode == 2 and "site.toml" in result.stderr and "Traceback" not in result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_killed_mid_run_then_rerun_equals_an_uninterrupted_run(clean_run, truth_site, tmp_path):
+    out = tmp_path / "out"
+    process = subprocess.Popen([sys.executable, "-m", "flows.cli", "label", str(truth_site), "--out", str(out)],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    for line in process.stdout:  # kill once the first batch is being labelled
+        if "label-demo_truth-2026-04-15-0000" in line or "label-observation" in line:
+            break
+    time.sleep(0.5)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert not list(out.rglob("*.json.tmp"))
+    result = bimlabel("label", truth_site, "--out", out, "--quiet")
+    assert result.returncode == 0, result.stderr
+    assert tree_digest(out / "demo_truth" / "dataset") == tree_digest(clean_run[0] / "demo_truth" / "dataset")
