@@ -138,7 +138,7 @@ def _encode_groups(slot, start, end, n_slots, h, w):
         fill[slot[i]] += 1
     area = np.zeros(n_slots, np.int64)
     bbox = np.zeros((n_slots, 4), np.int64)
-    text = np.empty(7 * (2 * slot.size + n_slots) + 16, np.uint8)
+    text = np.empty(13 * (2 * slot.size + n_slots) + 16, np.uint8)  # <= 13 chars per int64
     text_start = np.zeros(n_slots, np.int64)
     text_end = np.zeros(n_slots, np.int64)
     p = 0
@@ -274,16 +274,7 @@ def _fill_box(counts, h, x0, y0, box_w, box_h):
 
 def decode_box(label_or_rle: ElementLabel | RleDict) -> tuple[npt.NDArray[np.uint8], int, int]:
     """(mask (bh, bw) uint8 of the visible box, x0, y0): the RLE decoded over its box only."""
-    rle = label_or_rle.rle if isinstance(label_or_rle, ElementLabel) else label_or_rle
-    h, w = (int(v) for v in rle["size"])
-    raw = rle["counts"]
-    if isinstance(raw, (str, bytes)):
-        codes = np.frombuffer(raw.encode("ascii") if isinstance(raw, str) else raw, np.uint8)
-        counts = _counts_from_string(codes)
-    else:
-        counts = np.asarray(raw, np.int64)
-    if int(counts.sum()) != h * w:
-        raise ValueError(f"RLE counts sum to {int(counts.sum())}, not height x width = {h * w}")
+    counts, h, _ = _counts_and_size(label_or_rle)
     x0, y0, bw, bh = _bbox_from_counts(counts, h)
     return _fill_box(counts, h, x0, y0, bw, bh), x0, y0
 
@@ -318,18 +309,63 @@ def _as_box(obj: ElementLabel | RleDict | npt.NDArray[np.bool_]) -> tuple[npt.ND
 
 # --- polygons --------------------------------------------------------------------------------------
 
+@numba.njit(cache=True)
+def _column_extents(counts, h, x0, box_w):
+    """Per column of the box: first row and one past the last row of the foreground (top = h when the
+    column is empty), straight from the runs, without decoding the mask."""
+    top = np.full(box_w, h, np.int64)
+    bottom = np.zeros(box_w, np.int64)
+    pos = 0
+    for k in range(counts.size):
+        n = counts[k]
+        if k % 2 == 1 and n > 0:
+            a, b = pos, pos + n - 1  # first and last pixel of the run
+            xa, xb = a // h - x0, b // h - x0
+            top[xa] = min(top[xa], a % h)
+            bottom[xb] = max(bottom[xb], b % h + 1)
+            if xb > xa:
+                bottom[xa] = h
+                top[xb] = 0
+                for x in range(xa + 1, xb):
+                    top[x], bottom[x] = 0, h
+        pos += n
+    return top, bottom
+
+
+def _counts_and_size(obj: ElementLabel | RleDict) -> tuple[npt.NDArray[np.int64], int, int]:
+    rle = obj.rle if isinstance(obj, ElementLabel) else obj
+    h, w = (int(v) for v in rle["size"])
+    raw = rle["counts"]
+    if isinstance(raw, (str, bytes)):
+        counts = _counts_from_string(np.frombuffer(raw.encode("ascii") if isinstance(raw, str) else raw, np.uint8))
+    else:
+        counts = np.asarray(raw, np.int64)
+    if int(counts.sum()) != h * w:
+        raise ValueError(f"RLE counts sum to {int(counts.sum())}, not height x width = {h * w}")
+    return counts, h, w
+
+
 def convex_hull(label_or_mask_rle: ElementLabel | RleDict | npt.NDArray[np.bool_]) -> list[float]:
     """Convex hull of the visible pixels as a flat [x1, y1, x2, y2, ...] polygon of pixel corners, so it
-    encloses every pixel (the paper's label polygon); [] for an empty mask."""
-    crop, x0, y0 = _as_box(label_or_mask_rle)
-    if crop.size == 0 or not crop.any():
-        return []
-    filled = crop.any(axis=0)
-    cols = np.flatnonzero(filled)
-    top = crop.argmax(axis=0)[cols]
-    bottom = crop.shape[0] - crop[::-1].argmax(axis=0)[cols]  # one past the last row
-    xs = np.concatenate([cols, cols + 1, cols, cols + 1]) + x0
-    ys = np.concatenate([top, top, bottom, bottom]) + y0
+    encloses every pixel (the paper's label polygon); [] for an empty mask. From an RLE it works on the
+    runs (per-column extents), never on a decoded mask."""
+    if isinstance(label_or_mask_rle, (ElementLabel, dict)):
+        counts, h, _ = _counts_and_size(label_or_mask_rle)
+        x0, _, box_w, _ = _bbox_from_counts(counts, h)
+        if box_w == 0:
+            return []
+        top, bottom = _column_extents(counts, h, x0, box_w)
+    else:
+        crop, x0, y0 = _as_box(label_or_mask_rle)
+        if crop.size == 0:
+            return []
+        top = crop.argmax(axis=0) + y0
+        bottom = np.where(crop.any(axis=0), crop.shape[0] - crop[::-1].argmax(axis=0) + y0, top)
+    cols = np.flatnonzero(bottom > top)
+    top, bottom = top[cols], bottom[cols]
+    cols = cols + x0
+    xs = np.concatenate([cols, cols + 1, cols, cols + 1])
+    ys = np.concatenate([top, top, bottom, bottom])
     hull = cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32))
     return [float(v) for v in hull.reshape(-1)]
 

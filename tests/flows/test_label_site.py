@@ -126,3 +126,40 @@ def test_killed_mid_run_then_rerun_equals_an_uninterrupted_run(clean_run, truth_
     result = bimlabel("label", truth_site, "--out", out, "--quiet")
     assert result.returncode == 0, result.stderr
     assert tree_digest(out / "demo_truth" / "dataset") == tree_digest(clean_run[0] / "demo_truth" / "dataset")
+
+
+def smb_site(truth_site: Path, smb_server, folder: Path) -> Path:
+    """The truth site with its photos on the Samba share, read through [storage.smb]."""
+    shutil.copytree(truth_site.parent / "photos", smb_server.root / "flowtest", dirs_exist_ok=True)
+    text = truth_site.read_text().replace('images = "photos/', f'images = "{smb_server.url("flowtest")}/')
+    text = text.replace('schedule = "schedule.csv"\n', 'schedule = "schedule.csv"\n\n[storage.smb]\n'
+                        f'username = "{smb_server.username}"\npassword_env = "BIMLABEL_SMB_PASSWORD"\n', 1)
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in ("model", "truth"):
+        shutil.copytree(truth_site.parent / name, folder / name, dirs_exist_ok=True)
+    shutil.copy(truth_site.parent / "schedule.csv", folder / "schedule.csv")
+    (folder / "truth.toml").write_text(text)
+    return folder / "truth.toml"
+
+
+def test_photos_on_smb_give_the_same_dataset_and_the_password_leaks_nowhere(clean_run, truth_site, smb_server,
+                                                                            tmp_path):
+    site = smb_site(truth_site, smb_server, tmp_path / "site")
+    out = tmp_path / "out"
+    result = bimlabel("label", site, "--out", out, env={"BIMLABEL_SMB_PASSWORD": smb_server.password})
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert tree_digest(out / "demo_truth" / "dataset") == tree_digest(clean_run[0] / "demo_truth" / "dataset")
+    assert smb_server.password not in result.stdout + result.stderr
+    for path in out.rglob("*"):
+        if path.is_file() and path.suffix in (".json", ".md", ".toml", ".csv", ".txt", ".parquet"):
+            assert smb_server.password.encode() not in path.read_bytes(), path
+
+
+def test_a_wrong_smb_password_is_one_line_and_exit_2(truth_site, smb_server, tmp_path):
+    site = smb_site(truth_site, smb_server, tmp_path / "site")
+    wrong = "Wrong-" + smb_server.password
+    result = bimlabel("label", site, "--out", tmp_path / "out", env={"BIMLABEL_SMB_PASSWORD": wrong})
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "refused the login" in lines[0] and wrong not in result.stderr
+    assert not (tmp_path / "out").exists()
