@@ -89,6 +89,13 @@ def split_counts(n: int, ratios: tuple[float, float, float]) -> tuple[int, int, 
     return counts[0], counts[1], counts[2]
 
 
+def overlay_sample(image_keys: Sequence[str], n: int = 20, seed: int = 0) -> list[str]:
+    """A seeded, order-independent sample of n image keys (sorted) to draw overlays for."""
+    if n < 0:
+        raise ValueError(f"n must be >= 0, got {n}")
+    return sorted(sorted(set(image_keys), key=lambda k: (_hash(seed, k), k))[:n])
+
+
 def _hash(seed: int, unit: str) -> str:
     return hashlib.sha256(f"{int(seed)}\0{unit}".encode()).hexdigest()
 

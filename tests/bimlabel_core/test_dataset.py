@@ -211,6 +211,14 @@ def test_tiny_datasets_still_get_a_train_image_and_then_one_per_split(n, expecte
     assert dataset.split_counts(n, (1.0, 0.0, 0.0)) == (n, 0, 0)
 
 
+def test_the_overlay_sample_is_seeded_sorted_and_order_independent():
+    keys = [f"k{i:02d}" for i in range(40)]
+    sample = dataset.overlay_sample(keys, 5, seed=1)
+    assert len(sample) == 5 and sample == sorted(sample) and set(sample) <= set(keys)
+    assert dataset.overlay_sample(keys[::-1], 5, seed=1) == sample
+    assert dataset.overlay_sample(keys[:3], 5) == keys[:3]
+
+
 def test_bad_split_arguments_are_rejected():
     with pytest.raises(ValueError, match="unique"):
         dataset.assign_splits(["a", "a"])
