@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 from pycocotools import mask as mask_utils
+from scipy.spatial import cKDTree
 
 from bimlabel_core.labels import RleDict, decode_box
 
@@ -326,14 +327,18 @@ def boundary_f(auto: npt.NDArray[np.uint8], manual: npt.NDArray[np.uint8], toler
     n_auto, n_manual = int(b_auto.sum()), int(b_manual.sum())
     if n_auto == 0 or n_manual == 0:
         return 1.0 if n_auto == n_manual else 0.0
-    precision = float(np.mean(_distance_to(b_manual)[b_auto] <= tolerance_px))
-    recall = float(np.mean(_distance_to(b_auto)[b_manual] <= tolerance_px))
+    p_auto, p_manual = (cv2.findNonZero(b.view(np.uint8)).reshape(-1, 2) for b in (b_auto, b_manual))
+    precision = _share_within(p_auto, p_manual, tolerance_px)
+    recall = _share_within(p_manual, p_auto, tolerance_px)
     return 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
 
 
-def _distance_to(pixels: npt.NDArray[np.bool_]) -> npt.NDArray[np.float32]:
-    """Exact Euclidean distance [px] from every pixel centre to the nearest True pixel."""
-    return cv2.distanceTransform(np.where(pixels, 0, 255).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+def _share_within(points: npt.NDArray[np.intp], others: npt.NDArray[np.intp], tolerance_px: float) -> float:
+    """Share of points (n, 2) pixel coordinates within tolerance_px (Euclidean, inclusive) of any of others.
+    A k-d tree over boundary pixels costs O(perimeter log perimeter), not O(box area) like a distance
+    transform. Squared lattice distances are integers, so the 1e-6 slack only makes the bound inclusive."""
+    distance, _ = cKDTree(others).query(points, distance_upper_bound=tolerance_px + 1e-6)
+    return float(np.mean(distance <= tolerance_px + 1e-6))
 
 
 def _measure(auto_rle: RleDict, manual_rle: RleDict, tolerance_px: float) -> tuple[int, float, float, float]:
@@ -372,7 +377,11 @@ def _evaluate_image(auto: _Image, manual: _Image, cats: tuple[Mapping, Mapping],
     for i, m in enumerate(m_labels):
         if i in partner:
             a = a_labels[partner[i][0]]
-            area, p_o, iou_i, bf = _measure(a.rle, m.rle, tolerance)
+            try:
+                area, p_o, iou_i, bf = _measure(a.rle, m.rle, tolerance)
+            except ValueError as exc:  # a compressed RLE whose counts do not fill the image
+                raise ValueError(f"image {manual.file_name!r}: {sources[0]} annotation {a.ann_id} or "
+                                 f"{sources[1]} annotation {m.ann_id}: {exc}") from exc
             rows.append(LabelRow(manual.file_name, m.ann_id, a.ann_id, m.category, m.guid or a.guid, area,
                                  p_o, iou_i, bf, partner[i][1], a.category))
         else:

@@ -146,7 +146,33 @@ def pose_matrix(cam_from_world: npt.ArrayLike) -> npt.NDArray[np.float64]:
 
 
 def visible_counts(element_index: npt.NDArray[np.int32]) -> dict[int, int]:
-    """element -> pixel count of an index buffer (one bincount pass, no sort)."""
-    counts = np.bincount(element_index.ravel() + 1)[1:]
+    """element -> pixel count of an index buffer (one parallel histogram pass, no sort)."""
+    counts = _histogram(np.ascontiguousarray(element_index).reshape(-1))
     ids = np.flatnonzero(counts)
     return {int(i): int(counts[i]) for i in ids}
+
+
+def _histogram(values):
+    import numba
+
+    global _HISTOGRAM
+    if _HISTOGRAM is None:
+        @numba.njit(cache=True, parallel=True)
+        def histogram(values):
+            top = -1
+            for v in values:
+                top = max(top, v)
+            chunks = 16
+            partial = np.zeros((chunks, top + 1), np.int64)
+            n = values.shape[0]
+            for k in numba.prange(chunks):
+                for i in range(k * n // chunks, (k + 1) * n // chunks):
+                    if values[i] >= 0:
+                        partial[k, values[i]] += 1
+            return partial.sum(axis=0)
+
+        _HISTOGRAM = histogram
+    return _HISTOGRAM(values)
+
+
+_HISTOGRAM = None

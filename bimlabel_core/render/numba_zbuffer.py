@@ -64,8 +64,9 @@ class _Rays:
                 uu, vv = np.meshgrid(cols, rows)
                 pts = np.stack([uu.ravel(), vv.ravel()], axis=1)
                 self.corners = cam_from_img(camera, pts).reshape(len(rows), len(cols), 2)
-        bounds = _tile_bounds(self.mode, self.affine, self.grid, self.corners, self.canvas_h, self.canvas_w,
-                              self.mx, self.my, self.height, self.width, self.tiles_h, self.tiles_w)
+        bounds, self.rows = _tile_bounds(self.mode, self.affine, self.grid, self.corners, self.canvas_h,
+                                         self.canvas_w, self.mx, self.my, self.height, self.width, self.tiles_h,
+                                         self.tiles_w)
         self.nodes, self.level_info = _pyramid(bounds)
 
 
@@ -137,7 +138,7 @@ class NumbaRenderer:
         index = np.full((camera.height, camera.width), -1, np.int32)
         depth = np.full((camera.height, camera.width), np.inf, np.float32)
         _render_kernel(tri, bbox, ranges, order, self.face_element, self.priority, self.scene.tie_tolerance_m,
-                       rays.mode, rays.affine, rays.grid, rays.nodes,
+                       rays.mode, rays.affine, rays.grid, rays.nodes, rays.rows,
                        index, depth, min(self.bands, rays.tiles_h), NEAR_M)
         return Rendering(index, depth, visible_counts(index))
 
@@ -186,17 +187,28 @@ def _ray(mode, affine, grid, corners, r, c, mx, my, height, width):
 
 @numba.njit(cache=True, parallel=True)
 def _tile_bounds(mode, affine, grid, corners, canvas_h, canvas_w, mx, my, height, width, tiles_h, tiles_w):
+    """Ray boxes (xmin, xmax, ymin, ymax) of every tile, and of every tile's row of pixels (rows), so a
+    face can skip the rows of a tile its box or edges miss (float32: only compared, never interpolated;
+    widened by one float32 step so the boxes stay conservative)."""
     bounds = np.empty((tiles_h, tiles_w, 4))
+    rows = np.empty((tiles_h * TILE, tiles_w, 4), np.float32)
     for ti in numba.prange(tiles_h):
         for tj in range(tiles_w):
             x0, x1, y0, y1 = np.inf, -np.inf, np.inf, -np.inf
-            for r in range(ti * TILE, min((ti + 1) * TILE, canvas_h)):
-                for c in range(tj * TILE, min((tj + 1) * TILE, canvas_w)):
-                    x, y = _ray(mode, affine, grid, corners, r, c, mx, my, height, width)
-                    if np.isfinite(x) and np.isfinite(y):
-                        x0, x1, y0, y1 = min(x0, x), max(x1, x), min(y0, y), max(y1, y)
+            for r in range(ti * TILE, (ti + 1) * TILE):
+                rx0, rx1, ry0, ry1 = np.inf, -np.inf, np.inf, -np.inf
+                if r < canvas_h:
+                    for c in range(tj * TILE, min((tj + 1) * TILE, canvas_w)):
+                        x, y = _ray(mode, affine, grid, corners, r, c, mx, my, height, width)
+                        if np.isfinite(x) and np.isfinite(y):
+                            rx0, rx1, ry0, ry1 = min(rx0, x), max(rx1, x), min(ry0, y), max(ry1, y)
+                x0, x1, y0, y1 = min(x0, rx0), max(x1, rx1), min(y0, ry0), max(y1, ry1)
+                rows[r, tj, 0] = np.nextafter(np.float32(rx0), np.float32(-np.inf))
+                rows[r, tj, 1] = np.nextafter(np.float32(rx1), np.float32(np.inf))
+                rows[r, tj, 2] = np.nextafter(np.float32(ry0), np.float32(-np.inf))
+                rows[r, tj, 3] = np.nextafter(np.float32(ry1), np.float32(np.inf))
             bounds[ti, tj, 0], bounds[ti, tj, 1], bounds[ti, tj, 2], bounds[ti, tj, 3] = x0, x1, y0, y1
-    return bounds
+    return bounds, rows
 
 
 @numba.njit(cache=True, parallel=True)
@@ -256,32 +268,34 @@ def _tile_ranges(bbox, nodes, level_info):
     m = bbox.shape[0]
     top = level_info.shape[0] - 1
     ranges = np.zeros((m, 4), np.int64)
-    for f in numba.prange(m):
-        bx0, bx1, by0, by1 = bbox[f, 0], bbox[f, 1], bbox[f, 2], bbox[f, 3]
-        if bx0 > bx1:
-            continue
+    chunks = 64
+    for chunk in numba.prange(chunks):
         stack = np.empty((4 * top + 8, 3), np.int64)
-        stack[0, 0], stack[0, 1], stack[0, 2] = top, 0, 0
-        sp = 1
-        r0, r1, c0, c1 = 1 << 40, -1, 1 << 40, -1
-        while sp > 0:
-            sp -= 1
-            lv, i, j = stack[sp, 0], stack[sp, 1], stack[sp, 2]
-            offset, rows, cols = level_info[lv, 0], level_info[lv, 1], level_info[lv, 2]
-            if i >= rows or j >= cols or not _overlaps(nodes, offset + i * cols + j, bx0, bx1, by0, by1):
+        for f in range(chunk * m // chunks, (chunk + 1) * m // chunks):
+            bx0, bx1, by0, by1 = bbox[f, 0], bbox[f, 1], bbox[f, 2], bbox[f, 3]
+            if bx0 > bx1:
                 continue
-            span = level_info[lv, 3]
-            if i * span >= r0 and (i + 1) * span <= r1 and j * span >= c0 and (j + 1) * span <= c1:
-                continue  # already inside the rectangle found so far
-            if lv == 0:
-                r0, r1, c0, c1 = min(r0, i), max(r1, i + 1), min(c0, j), max(c1, j + 1)
-                continue
-            for di in range(2):
-                for dj in range(2):
-                    stack[sp, 0], stack[sp, 1], stack[sp, 2] = lv - 1, 2 * i + di, 2 * j + dj
-                    sp += 1
-        if r1 > r0:
-            ranges[f, 0], ranges[f, 1], ranges[f, 2], ranges[f, 3] = r0, r1, c0, c1
+            stack[0, 0], stack[0, 1], stack[0, 2] = top, 0, 0
+            sp = 1
+            r0, r1, c0, c1 = 1 << 40, -1, 1 << 40, -1
+            while sp > 0:
+                sp -= 1
+                lv, i, j = stack[sp, 0], stack[sp, 1], stack[sp, 2]
+                offset, rows, cols = level_info[lv, 0], level_info[lv, 1], level_info[lv, 2]
+                if i >= rows or j >= cols or not _overlaps(nodes, offset + i * cols + j, bx0, bx1, by0, by1):
+                    continue
+                span = level_info[lv, 3]
+                if i * span >= r0 and (i + 1) * span <= r1 and j * span >= c0 and (j + 1) * span <= c1:
+                    continue  # already inside the rectangle found so far
+                if lv == 0:
+                    r0, r1, c0, c1 = min(r0, i), max(r1, i + 1), min(c0, j), max(c1, j + 1)
+                    continue
+                for di in range(2):
+                    for dj in range(2):
+                        stack[sp, 0], stack[sp, 1], stack[sp, 2] = lv - 1, 2 * i + di, 2 * j + dj
+                        sp += 1
+            if r1 > r0:
+                ranges[f, 0], ranges[f, 1], ranges[f, 2], ranges[f, 3] = r0, r1, c0, c1
     return ranges
 
 
@@ -298,9 +312,44 @@ def _tile_may_hit(nodes, n, t, bx0, bx1, by0, by1):
     return True
 
 
+@numba.njit(cache=True, inline="always")
+def _row_may_hit(rows, r, tj, t, bx0, bx1, by0, by1):
+    x0, x1, y0, y1 = rows[r, tj, 0], rows[r, tj, 1], rows[r, tj, 2], rows[r, tj, 3]
+    if x0 > bx1 or x1 < bx0 or y0 > by1 or y1 < by0:
+        return False
+    for k in range(3):
+        a, b, c = t[3 * k], t[3 * k + 1], t[3 * k + 2]
+        if a * (x1 if a > 0 else x0) + b * (y1 if b > 0 else y0) + c < 0.0:
+            return False
+    return True
+
+
+@numba.njit(cache=True, inline="always")
+def _pixel_edges(t, affine, mx, my):
+    """Pinhole only: the three edge functions as a * col + b * row + c over canvas pixel indices (the
+    same functions as over normalised rays, so their sum, hence the depth, is unchanged)."""
+    fx, fy, cx, cy = affine[0], affine[1], affine[2], affine[3]
+    ox, oy = (0.5 - mx - cx) / fx, (0.5 - my - cy) / fy
+    return (t[0] / fx, t[1] / fy, t[2] + t[0] * ox + t[1] * oy,
+            t[3] / fx, t[4] / fy, t[5] + t[3] * ox + t[4] * oy,
+            t[6] / fx, t[7] / fy, t[8] + t[6] * ox + t[7] * oy)
+
+
+@numba.njit(cache=True, inline="always")
+def _pixel_window(bbox, f, affine, mx, my):
+    fx, fy, cx, cy = affine[0], affine[1], affine[2], affine[3]
+    col0 = np.floor(bbox[f, 0] * fx + cx + mx - 0.5) - 1.0
+    col1 = np.ceil(bbox[f, 1] * fx + cx + mx - 0.5) + 2.0
+    row0 = np.floor(bbox[f, 2] * fy + cy + my - 0.5) - 1.0
+    row1 = np.ceil(bbox[f, 3] * fy + cy + my - 0.5) + 2.0
+    big = 1e15
+    return (np.int64(max(-1.0, min(col0, big))), np.int64(max(-1.0, min(col1, big))),
+            np.int64(max(-1.0, min(row0, big))), np.int64(max(-1.0, min(row1, big))))
+
+
 @numba.njit(cache=True, parallel=True)
-def _render_kernel(tri, bbox, ranges, order, face_element, priority, tie_m, mode, affine, grid, nodes, index,
-                   depth, bands, near):
+def _render_kernel(tri, bbox, ranges, order, face_element, priority, tie_m, mode, affine, grid, nodes, rows,
+                   index, depth, bands, near):
     """Faces in `order` (nearest first); a tile whose farthest drawn depth is nearer than a face's
     nearest point (less the tie tolerance) is skipped for that face (hierarchical z), which the exact
     per-pixel test would reject anyway. A surface wins a pixel when it is nearer by more than tie_m,
@@ -319,6 +368,11 @@ def _render_kernel(tri, bbox, ranges, order, face_element, priority, tie_m, mode
             element = face_element[f]
             z_min = t[10]
             bx0, bx1, by0, by1 = bbox[f, 0], bbox[f, 1], bbox[f, 2], bbox[f, 3]
+            e0, e1, e2, e3, e4, e5, e6, e7, e8 = _pixel_edges(t, affine, 0, 0)
+            if mode == 0:
+                col0, col1, row0, row1 = _pixel_window(bbox, f, affine, 0, 0)
+            else:
+                col0, col1, row0, row1 = 0, width, 0, height
             for ti in range(r0, r1):
                 for tj in range(ranges[f, 2], ranges[f, 3]):
                     if z_min > tile_far[ti - tr0, tj] + tie_m:
@@ -326,12 +380,19 @@ def _render_kernel(tri, bbox, ranges, order, face_element, priority, tie_m, mode
                     if not _tile_may_hit(nodes, ti * tiles_w + tj, t, bx0, bx1, by0, by1):
                         continue
                     wrote = False
-                    for r in range(ti * TILE, min((ti + 1) * TILE, height)):
-                        for c in range(tj * TILE, min((tj + 1) * TILE, width)):
-                            x, y = _ray(mode, affine, grid, grid, r, c, 0, 0, height, width)
-                            w0 = t[0] * x + t[1] * y + t[2]
-                            w1 = t[3] * x + t[4] * y + t[5]
-                            w2 = t[6] * x + t[7] * y + t[8]
+                    for r in range(max(ti * TILE, row0), min((ti + 1) * TILE, height, row1)):
+                        if mode == 1 and not _row_may_hit(rows, r, tj, t, bx0, bx1, by0, by1):
+                            continue
+                        for c in range(max(tj * TILE, col0), min((tj + 1) * TILE, width, col1)):
+                            if mode == 0:
+                                w0 = e0 * c + e1 * r + e2
+                                w1 = e3 * c + e4 * r + e5
+                                w2 = e6 * c + e7 * r + e8
+                            else:
+                                x, y = np.float64(grid[r, c, 0]), np.float64(grid[r, c, 1])
+                                w0 = t[0] * x + t[1] * y + t[2]
+                                w1 = t[3] * x + t[4] * y + t[5]
+                                w2 = t[6] * x + t[7] * y + t[8]
                             if w0 >= 0.0 and w1 >= 0.0 and w2 >= 0.0:
                                 s = w0 + w1 + w2
                                 if s > 0.0:

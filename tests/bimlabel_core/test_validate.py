@@ -152,6 +152,19 @@ def test_images_match_by_file_name_then_unique_base_name_and_one_sided_images_ar
     assert (s["count"], s["extra"]) == (2, 0)
 
 
+def test_an_image_without_manual_labels_counts_its_auto_labels_as_extra_and_has_no_means():
+    result = validate_labels(_doc({"a.jpg": [(_rect(10, 50, 10, 50), "wall", "G1")]}), _doc({"a.jpg": []}))
+    s = result.summary()
+    assert (s["count"], s["extra"], s["p_o_mean"], s["per_category"]) == (0, 1, None, {})
+
+
+def test_a_compressed_rle_that_does_not_fill_the_image_is_a_value_error_naming_the_annotation():
+    manual = _doc({"a.jpg": [(_rect(10, 50, 10, 50), "wall", None)]})
+    manual["annotations"][0]["segmentation"]["counts"] = _rle(_rect(10, 50, 10, 50, (60, 80)))["counts"]
+    with pytest.raises(ValueError, match="manual annotation 1"):
+        validate_labels(_doc({"a.jpg": [(_rect(10, 50, 10, 50), "wall", None)]}), manual)
+
+
 def test_no_image_in_common_is_a_value_error():
     label = [(_rect(10, 50, 10, 50), "wall", None)]
     with pytest.raises(ValueError, match="no image file name in common"):

@@ -115,12 +115,13 @@ def test_bad_site_file_exits_2_and_writes_nothing(tmp_path):
 def test_killed_mid_run_then_rerun_equals_an_uninterrupted_run(clean_run, truth_site, tmp_path):
     out = tmp_path / "out"
     process = subprocess.Popen([sys.executable, "-m", "flows.cli", "label", str(truth_site), "--out", str(out)],
-                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                               start_new_session=True)
     for line in process.stdout:  # kill once the first batch is being labelled
         if "label-demo_truth-2026-04-15-0000" in line or "label-observation" in line:
             break
     time.sleep(0.5)
-    process.send_signal(signal.SIGKILL)
+    os.killpg(process.pid, signal.SIGKILL)  # the CLI and the Prefect server it started
     process.wait()
     assert not list(out.rglob("*.json.tmp"))
     result = bimlabel("label", truth_site, "--out", out, "--quiet")
