@@ -13,7 +13,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy.spatial.transform import Rotation
 
 if TYPE_CHECKING:
     import ifcopenshell
@@ -433,6 +432,8 @@ def _point_to_plane_step(
         columns.append(np.einsum("ij,ij->i", normals, centred)[:, None])
     residual = np.einsum("ij,ij->i", normals, targets - points)
     x = np.linalg.lstsq(np.hstack(columns), residual, rcond=None)[0]
+    from scipy.spatial.transform import Rotation  # scipy.spatial costs 0.4 s to import: only here
+
     rotation = Rotation.from_rotvec(x[:3]).as_matrix()
     scale = 1.0 + x[6] if with_scale else 1.0
     return similarity_matrix(scale, rotation, centroid + x[3:6] - scale * rotation @ centroid)

@@ -27,6 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
     label.add_argument("--seed", type=int, default=None, help="seed of the split (default: the site file's, 0)")
     label.add_argument("--batch-size", type=int, default=None, help="photos per render task (default 16)")
     label.add_argument("--quiet", action="store_true", help="only warnings and the final summary")
+    label.add_argument("--dry-run", action="store_true",
+                       help="check the site file, model, reconstructions and photos; render nothing")
 
     validate = commands.add_parser("validate", help="compare auto labels with manual COCO labels")
     validate.add_argument("auto", type=Path, help="COCO json of the automatic labels")
@@ -40,6 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
     inspect.add_argument("--prefer", action="append", default=[], metavar="FILE",
                          help="file that wins for a GlobalId two files model differently (repeatable)")
 
+    server = commands.add_parser("server", help="a local Prefect server in the background that runs reuse")
+    server.add_argument("action", choices=["start", "stop", "status"])
+    server.add_argument("--port", type=int, default=4200)
+
     demo = commands.add_parser("demo", help="make the sample site, run SfM, label, validate")
     demo.add_argument("--out", type=Path, default=Path("out"), help="output root (default: ./out)")
     return parser
@@ -47,7 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    handler = {"inspect": _inspect, "label": _label, "validate": _validate, "demo": _demo}[args.command]
+    handler = {"inspect": _inspect, "label": _label, "validate": _validate, "demo": _demo,
+               "server": _server}[args.command]
     try:
         return handler(args)
     except ValueError as exc:
@@ -72,6 +79,11 @@ def _label(args: argparse.Namespace) -> int:
     from flows.runtime import check_site_inputs, configure_prefect
 
     site = check_site_inputs(args.site, args.date or None, args.backend)
+    if args.dry_run:
+        from flows.runtime import dry_run
+
+        print(dry_run(site, args.date or None))
+        return EXIT_OK
     configure_prefect(quiet=args.quiet)
     from flows.label_site import label_site
 
@@ -106,6 +118,20 @@ def _demo(args: argparse.Namespace) -> int:
           f"(min {summary['p_o_min']:.4f}), IoU mean {summary['iou_mean']:.4f}")
     print(f"written: {args.out / report['site'] / 'report' / 'validation.json'}")
     return code
+
+
+def _server(args: argparse.Namespace) -> int:
+    from flows import server
+
+    if args.action == "start":
+        print(f"Prefect server at {server.start(args.port)} (bimlabel label runs use it; "
+              "`bimlabel server stop` ends it)")
+    elif args.action == "stop":
+        print("stopped" if server.stop() else "no server was running")
+    else:
+        url = server.running_server()
+        print(f"running at {url}" if url else "not running")
+    return EXIT_OK
 
 
 def _quiet_ifcopenshell() -> None:

@@ -15,6 +15,40 @@ def configure_prefect(quiet: bool = False) -> None:
     }
     for key, value in defaults.items():
         os.environ.setdefault(key, value)
+    if "PREFECT_API_URL" not in os.environ:
+        from flows.server import running_server
+
+        url = running_server()
+        if url:
+            os.environ["PREFECT_API_URL"] = url
+
+
+def dry_run(site, dates: list[str] | None) -> str:
+    """Check what a run would read, without Prefect and without rendering: the model files open as
+    IFC, each reconstruction loads, and its posed photos are present. ValueError for a problem."""
+    from bimlabel_core.fetch import list_images, storage_options_for
+    from bimlabel_core.ifc_model import open_ifc
+    from bimlabel_core.poses import load_reconstruction
+    from bimlabel_core.site import is_url
+
+    lines = [f"site {site.name}: {len(site.ifc)} IFC file(s)"]
+    for path in site.ifc:
+        if not is_url(path):
+            open_ifc(path)
+    for obs in site.observations_for(dates):
+        date = obs.date.isoformat()
+        listed = {f.name for f in list_images(obs.images, storage_options_for(obs.images, site))}
+        if is_url(obs.reconstruction):
+            lines.append(f"{date}: {len(listed)} photos; reconstruction {obs.reconstruction} (remote, not checked)")
+            continue
+        poses = load_reconstruction(obs.reconstruction)
+        posed = [p.name for p in poses.images]
+        missing = [n for n in posed if n not in listed]
+        lines.append(f"{date}: {len(posed)} posed photos, {len(posed) - len(missing)} present, "
+                     f"{len(missing)} missing, {len(poses.skipped)} skipped in the reconstruction")
+        for name in missing[:10]:
+            lines.append(f"  missing: {name}")
+    return "\n".join(lines)
 
 
 def check_site_inputs(site_file: Path, dates: list[str] | None, backend: str | None):

@@ -1,0 +1,65 @@
+"""`make bench`: every benchmark, then one markdown table (bench/results/RESULTS.md)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import traceback
+
+from bench.common import RESULTS
+
+
+def main() -> int:
+    from bench import ingest, render
+
+    benches = {"render": render.bench_render, "ingest": ingest.bench_ingest}
+    try:
+        from bench import pipeline
+
+        benches["pipeline"] = pipeline.bench_pipeline
+    except ImportError:
+        pass
+    try:
+        from bench import startup
+
+        benches["startup"] = startup.bench_startup
+    except ImportError:
+        pass
+    parser = argparse.ArgumentParser(prog="python -m bench.run")
+    parser.add_argument("--only", action="append", choices=sorted(benches), help="run only these")
+    parser.add_argument("--quick", action="store_true", help="smaller variants, fewer repeats")
+    args = parser.parse_args()
+    failed = []
+    for name in args.only or list(benches):
+        print(f"== {name}", flush=True)
+        try:
+            benches[name](quick=args.quick)
+        except Exception:
+            traceback.print_exc()
+            failed.append(name)
+    write_table()
+    print((RESULTS / "RESULTS.md").read_text())
+    return 1 if failed else 0
+
+
+def _rows(prefix: str, value, out: list) -> None:
+    if isinstance(value, dict):
+        for key, sub in value.items():
+            _rows(f"{prefix}.{key}" if prefix else key, sub, out)
+    elif isinstance(value, (int, float)) and not isinstance(value, bool):
+        out.append((prefix, f"{value:.4g}" if isinstance(value, float) else str(value)))
+    elif isinstance(value, str):
+        out.append((prefix, value))
+
+
+def write_table() -> None:
+    lines = ["# Benchmark results", "", "| benchmark | figure | value |", "|---|---|---|"]
+    for path in sorted(RESULTS.glob("*.json")):
+        rows: list = []
+        _rows("", json.loads(path.read_text()), rows)
+        lines += [f"| {path.stem} | {key} | {value} |" for key, value in rows]
+    (RESULTS / "RESULTS.md").write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
