@@ -211,3 +211,20 @@ def _atomic(path: Path, write: Callable[[Path], None]) -> Path:
         if os.path.exists(tmp):
             os.unlink(tmp)
     return path
+
+
+def observation_visibility(observation: str, global_ids: Sequence[str], ifc_classes: Sequence[str],
+                           categories: Sequence[str], states: pa.Table, batch_folders: Sequence[str | os.PathLike]
+                           ) -> VisibilityReport:
+    """The report of one labelled observation, from its element states (exists, reason) and the
+    visible pixel counts its batches recorded per photo."""
+    import json
+
+    visible: dict[str, dict[str, int]] = {}
+    for folder in batch_folders:
+        records = json.loads((Path(folder) / "records.json").read_text())
+        for record in records["images"]:
+            visible[record["name"]] = record["visible_px"]
+    built = np.asarray(states.column("exists").to_numpy(zero_copy_only=False), bool)
+    detected = np.array([r == "detected" for r in states.column("reason").to_pylist()], bool)
+    return visibility_report(observation, global_ids, built, detected, visible, ifc_classes, categories)

@@ -25,7 +25,7 @@ from tasks.fetch import fetch_photos, list_photos, local_input
 from tasks.model import load_model_folder
 from tasks.poses import observation_cameras
 from tasks.render import label_batch
-from tasks.report import write_report
+from tasks.report import write_report, write_visibility
 from tasks.select import select_elements
 from tasks.write import write_site_dataset
 
@@ -116,7 +116,8 @@ def label_site(site_file: str, out: str = "out", dates: list[str] | None = None,
                                split_by=site.split.split_by, seed=site.split.seed if seed is None else seed,
                                segmentation_format=site.labels.segmentation_format)
     summary = write_site_dataset(site.name, manifests, settings, str(site_out))
-    report = {"site": site.name, "dataset": summary,
+    visibility = write_visibility(model_folder, manifests, str(site_out))
+    report = {"site": site.name, "dataset": summary, "visibility": visibility,
               "observations": [{**m, "batches": m["batches_total"]} for m in manifests]}
     get_run_logger().info("site %s: %d observations written", site.name, len(manifests))
     return write_report(report, str(site_out))

@@ -11,6 +11,33 @@ from prefect.cache_policies import NO_CACHE
 from bimlabel_core.run_report import report_markdown
 
 
+@task(cache_policy=NO_CACHE, task_run_name="visibility")
+def write_visibility(model_folder: str, manifests: list[dict], site_out: str) -> list[dict]:
+    """Per observation, in how many photos each built element is visible, and whether it was detected
+    (the paper's Figure 9): report/visibility/ as Parquet, CSV, markdown and a bar chart."""
+    import pyarrow.parquet as pq
+
+    from bimlabel_core.cache import read_cached_model
+    from bimlabel_core.visibility_report import (
+        observation_visibility,
+        write_visibility_report,
+        write_visibility_summary,
+    )
+
+    model = read_cached_model(Path(model_folder))
+    folder = Path(site_out) / "report" / "visibility"
+    reports = []
+    for manifest in manifests:
+        states = pq.read_table(Path(site_out) / "cache" / "observations" / manifest["date"] / "states.parquet")
+        report = observation_visibility(manifest["date"], model.column("global_id"), model.column("ifc_class"),
+                                        model.column("category"), states, manifest["batches"])
+        write_visibility_report(report, folder)
+        reports.append(report)
+    if reports:
+        write_visibility_summary(reports, folder)
+    return [dict(r.counts, observation=r.observation) for r in reports]
+
+
 @task(cache_policy=NO_CACHE, task_run_name="report")
 def write_report(report: dict, site_out: str) -> dict:
     folder = Path(site_out) / "report"
