@@ -282,3 +282,21 @@ def write_as_built_csv(result: AsBuiltResult, path: str | os.PathLike,
         if os.path.exists(tmp):
             os.unlink(tmp)
     return path
+
+
+def detect_for_observation(model, reconstruction_dir, spec, base_dir, ifc_path, path: str | os.PathLike,
+                           max_views: int = 60, settings: DetectionSettings = DetectionSettings()) -> Path:
+    """Computed as-built status of one observation written to `path` (the contract's CSV plus scores):
+    the reconstruction's points in the BIM frame against the whole model, occlusion from depth maps of
+    up to `max_views` of its cameras (evenly chosen)."""
+    from bimlabel_core.pose_registration import register_reconstruction
+
+    poses, _ = register_reconstruction(reconstruction_dir, spec, base_dir, ifc_path)
+    images = poses.images[::max(1, -(-len(poses.images) // max_views))]
+    depth = render_depth_maps(model.vertices_m, model.faces, model.face_element, images)
+    result = detect_as_built(model.vertices_m, model.faces, model.face_element, model.num_elements,
+                             poses.points_world, poses=images, depth_maps=depth,
+                             point_views=poses.point_track_lengths, global_ids=model.column("global_id"),
+                             settings=settings)
+    write_as_built_csv(result, path)
+    return Path(path)

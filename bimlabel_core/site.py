@@ -86,7 +86,8 @@ class Observation:
     registration: RegistrationSpec
     """How SfM coordinates map to the BIM frame."""
     as_built: str | None = None
-    """Optional ``GlobalId,status`` table (absolute local path or URL)."""
+    """Optional ``GlobalId,status`` table (absolute local path or URL), or "computed": detect built
+    elements from the reconstruction's points (as_built.detect_as_built)."""
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,8 @@ class LabelSettings:
     """...and at least this ``visib_fract`` (visible / full projected pixels, in and outside the frame)."""
     segmentation_format: SegmentationFormat = "rle"
     """'rle' (compressed RLE, the contract's default) or 'polygon' (outer contours, for other tools)."""
+    crops: bool = False
+    """Also write a classification crop per label (OUT/<name>/crops/<category>/); decodes every photo."""
 
 
 @dataclass(frozen=True)
@@ -299,10 +302,14 @@ def _observations(ctx: _Context, value: Any) -> tuple[Observation, ...]:
             images=ctx.location(table["images"], f"{key}.images"),
             reconstruction=ctx.location(table["reconstruction"], f"{key}.reconstruction"),
             registration=_registration(ctx, table["registration"], f"{key}.registration"),
-            as_built=ctx.optional_location(table, "as_built", key),
+            as_built=(COMPUTED if table.get("as_built") == COMPUTED
+                      else ctx.optional_location(table, "as_built", key)),
         ))
     return tuple(observations)
 
+
+COMPUTED = "computed"
+"""`as_built = "computed"`: detect built elements from the reconstruction's points (as_built.py)."""
 
 REGISTRATION_FORMS = ("'identity', {gcp = \"gcp.csv\"}, {world_from_sfm = [[4x4]]} "
                       "or {ifc_map_conversion = true}")
@@ -367,12 +374,16 @@ def _storage(ctx: _Context, value: Any) -> dict[str, StorageConfig]:
 
 
 def _labels(ctx: _Context, value: Any) -> LabelSettings:
-    ctx.check_keys(value, "labels", ("min_visible_px", "min_visib_fract", "segmentation_format"))
+    ctx.check_keys(value, "labels", ("min_visible_px", "min_visib_fract", "segmentation_format", "crops"))
+    crops = value.get("crops", False)
+    if not isinstance(crops, bool):
+        raise ctx.error("labels.crops", f"{crops!r} is not true or false")
     return LabelSettings(
         min_visible_px=_int(ctx, value, "labels", "min_visible_px", LabelSettings.min_visible_px, minimum=0),
         min_visib_fract=_fraction(ctx, value, "labels", "min_visib_fract", LabelSettings.min_visib_fract),
         segmentation_format=_choice(ctx, value, "labels", "segmentation_format",
                                     LabelSettings.segmentation_format, get_args(SegmentationFormat)),
+        crops=crops,
     )
 
 

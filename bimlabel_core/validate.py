@@ -34,6 +34,7 @@ import numpy.typing as npt
 from pycocotools import mask as mask_utils
 from scipy.spatial import cKDTree
 
+from bimlabel_core import labels
 from bimlabel_core.labels import RleDict, decode_box
 
 BOUNDARY_TOLERANCE_FRACTION = 0.008
@@ -182,10 +183,8 @@ def _index(document: Mapping[str, Any], source: str) -> tuple[dict[str, _Image],
     for img in document["images"]:
         if not isinstance(img, dict) or not isinstance(img.get("file_name"), str) or "id" not in img:
             raise ValueError(f"{source}: image record {str(img)[:80]!r} has no id and file_name")
-        for key in ("height", "width"):
-            if not isinstance(img.get(key), int) or img[key] <= 0:
-                raise ValueError(f"{source}: image {img['file_name']!r}: {key} {img.get(key)!r} is not a "
-                                 "positive integer")
+        if not all(isinstance(img.get(k), int) and img[k] > 0 for k in ("height", "width")):
+            raise ValueError(f"{source}: image {img['file_name']!r}: height and width must be positive integers")
         by_id[img["id"]] = img
     anns: dict[Any, list[dict]] = {k: [] for k in by_id}
     for ann in document["annotations"]:
@@ -246,15 +245,28 @@ def segmentation_rle(segmentation: Any, height: int, width: int, where: str = "s
             return mask_utils.frPyObjects({"size": [height, width], "counts": [height * width]}, height, width)
         return mask_utils.merge(mask_utils.frPyObjects(polygons, height, width))
     if isinstance(segmentation, dict) and "counts" in segmentation and "size" in segmentation:
-        if [int(v) for v in segmentation["size"]] != [height, width]:
+        if not isinstance(segmentation["size"], list) or segmentation["size"] != [height, width]:
             raise ValueError(f"{where}: RLE size {segmentation['size']} is not the image's [{height}, {width}]")
         counts = segmentation["counts"]
         if isinstance(counts, (str, bytes)):
-            return {"size": [height, width], "counts": counts.encode("ascii") if isinstance(counts, str) else counts}
-        if isinstance(counts, list) and sum(counts) == height * width and min(counts, default=0) >= 0:
+            data = counts.encode("ascii", "replace") if isinstance(counts, str) else counts
+            _check_compressed(data, height * width, where)
+            return {"size": [height, width], "counts": data}
+        if (isinstance(counts, list) and all(isinstance(c, int) and c >= 0 for c in counts)
+                and sum(counts) == height * width):
             return mask_utils.frPyObjects({"size": [height, width], "counts": counts}, height, width)
         raise ValueError(f"{where}: RLE counts must be a string or non-negative integers summing to h x w")
     raise ValueError(f"{where}: segmentation is neither polygons nor RLE")
+
+
+def _check_compressed(data: bytes, n_pixels: int, where: str) -> None:
+    """ValueError unless data is a well-formed compressed RLE whose counts cover exactly n_pixels (pycocotools
+    loops forever on one that does not, and reads past the end of an unterminated one)."""
+    codes = np.frombuffer(data, np.uint8)
+    well_formed = codes.size and codes.min() >= 48 and codes.max() < 48 + 64 and not (codes[-1] - 48) & 0x20
+    counts = labels._counts_from_string(codes) if well_formed else None  # labels' numba decoder
+    if counts is None or (counts < 0).any() or int(counts.sum()) != n_pixels:
+        raise ValueError(f"{where}: compressed RLE counts are malformed or do not sum to height x width")
 
 
 def _labels(image: _Image, categories: Mapping[Any, str], source: str) -> list[_Label]:
@@ -304,11 +316,9 @@ def pair_masks(auto_rle: RleDict, manual_rle: RleDict) -> tuple[npt.NDArray[np.u
         return np.zeros((0, 0), np.uint8), np.zeros((0, 0), np.uint8), 0, 0
     x0, y0 = max(min(b[0] for b in boxes) - 1, 0), max(min(b[1] for b in boxes) - 1, 0)
     x1, y1 = min(max(b[2] for b in boxes) + 1, w), min(max(b[3] for b in boxes) + 1, h)
-    out = []
-    for m, x, y in parts:
-        canvas = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        canvas[y - y0:y - y0 + m.shape[0], x - x0:x - x0 + m.shape[1]] = m
-        out.append(canvas)
+    out = np.zeros((2, y1 - y0, x1 - x0), np.uint8)
+    for k, (m, x, y) in enumerate(parts):
+        out[k, y - y0:y - y0 + m.shape[0], x - x0:x - x0 + m.shape[1]] = m
     return out[0], out[1], x0, y0
 
 
@@ -377,11 +387,7 @@ def _evaluate_image(auto: _Image, manual: _Image, cats: tuple[Mapping, Mapping],
     for i, m in enumerate(m_labels):
         if i in partner:
             a = a_labels[partner[i][0]]
-            try:
-                area, p_o, iou_i, bf = _measure(a.rle, m.rle, tolerance)
-            except ValueError as exc:  # a compressed RLE whose counts do not fill the image
-                raise ValueError(f"image {manual.file_name!r}: {sources[0]} annotation {a.ann_id} or "
-                                 f"{sources[1]} annotation {m.ann_id}: {exc}") from exc
+            area, p_o, iou_i, bf = _measure(a.rle, m.rle, tolerance)
             rows.append(LabelRow(manual.file_name, m.ann_id, a.ann_id, m.category, m.guid or a.guid, area,
                                  p_o, iou_i, bf, partner[i][1], a.category))
         else:

@@ -103,7 +103,11 @@ def _print_report(report: dict, site_out: Path) -> int:
 
 
 def _validate(args: argparse.Namespace) -> int:
-    raise ValueError("validation is not available in this version")
+    from bimlabel_core.validation_report import run_validate
+
+    text, code = run_validate(args.auto, args.manual, args.json)
+    print(text)
+    return code
 
 
 def _demo(args: argparse.Namespace) -> int:

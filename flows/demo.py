@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 
@@ -25,6 +24,6 @@ def run_demo(out: Path, quiet: bool = False) -> tuple[dict, dict]:
     manual = read_dataset(out / truth["site"] / "dataset")
     result = validate_labels(auto, manual)
     folder = out / report["site"] / "report"
-    write_validation_report(result, folder)
-    summary = json.loads((folder / "validation.json").read_text())
-    return report, summary.get("summary", summary)
+    write_validation_report(result, folder, out / report["site"] / "dataset", out / truth["site"] / "dataset",
+                            auto=auto, manual=manual)
+    return report, result.summary()

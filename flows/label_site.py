@@ -20,13 +20,13 @@ from bimlabel_core.dataset_writer import DatasetSettings
 from bimlabel_core.ifc_model import IngestSettings
 from bimlabel_core.label_batch import LabelJob
 from bimlabel_core.schedule import load_schedule
-from bimlabel_core.site import Observation, Site, is_url, read_site
+from bimlabel_core.site import COMPUTED, Observation, Site, is_url, read_site
 from tasks.fetch import fetch_photos, list_photos, local_input
 from tasks.model import load_model_folder
 from tasks.poses import observation_cameras
 from tasks.render import label_batch
 from tasks.report import write_report, write_visibility
-from tasks.select import select_elements
+from tasks.select import computed_as_built, select_elements
 from tasks.write import write_site_dataset
 
 OVERLAYS_PER_OBSERVATION = 8
@@ -48,8 +48,12 @@ def label_observation(site: Site, observation: Observation, site_name: str, date
     reconstruction = local_input(observation.reconstruction, site, cache, f"{date}-reconstruction")
     cameras = observation_cameras(reconstruction, observation.registration.to_spec(), str(site.base_dir),
                                   ifc_paths[0], str(folder), date)
-    as_built = local_input(observation.as_built, site, cache, f"{date}-as_built.csv") \
-        if observation.as_built else None
+    if observation.as_built == COMPUTED:
+        as_built = computed_as_built(model_folder, reconstruction, observation.registration.to_spec(),
+                                     str(site.base_dir), ifc_paths[0], str(folder), date)
+    else:
+        as_built = local_input(observation.as_built, site, cache, f"{date}-as_built.csv") \
+            if observation.as_built else None
     states = select_elements(model_folder, schedule, as_built, date, str(folder))
     listed = {f.name: f for f in list_photos(observation.images, site)}
     posed = cameras["images"]
@@ -69,7 +73,7 @@ def label_observation(site: Site, observation: Observation, site_name: str, date
                        image_names=tuple(batch), images_dir=images_dir, observation_date=date, site=site_name,
                        categories=categories, backend=backend, min_visible_px=site.labels.min_visible_px,
                        min_visib_fract=site.labels.min_visib_fract,
-                       overlay_names=tuple(n for n in batch if n in overlays))
+                       overlay_names=tuple(n for n in batch if n in overlays), crops=site.labels.crops)
         futures.append(label_batch.submit(job, str(cache / "batches"), batch_name, fetched))
     results = [f.result() for f in futures]
     manifest = {

@@ -65,8 +65,9 @@ def check_site_inputs(site_file: Path, dates: list[str] | None, backend: str | N
     local += [("schedule", site.schedule), ("categories", site.categories)]
     for obs in observations:
         key = f"observations[{obs.date.isoformat()}]"
+        as_built = None if obs.as_built == "computed" else obs.as_built
         local += [(f"{key}.images", obs.images), (f"{key}.reconstruction", obs.reconstruction),
-                  (f"{key}.as_built", obs.as_built), (f"{key}.registration.gcp", obs.registration.gcp)]
+                  (f"{key}.as_built", as_built), (f"{key}.registration.gcp", obs.registration.gcp)]
     for key, location in local:
         if location and not is_url(location) and not Path(location).exists():
             raise ValueError(f"{site.path}: {key}: {location} does not exist")

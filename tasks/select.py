@@ -13,6 +13,19 @@ from bimlabel_core.cache import read_cached_model
 from bimlabel_core.schedule import Schedule, element_states
 
 
+@task(cache_policy=NO_CACHE, task_run_name="as-built-{date}")
+def computed_as_built(model_folder: str, reconstruction: str, spec, base_dir: str, ifc_path: str, folder: str,
+                      date: str) -> str:
+    """as_built = "computed": detected / built / not_built from the reconstruction's points."""
+    from bimlabel_core.as_built import detect_for_observation
+
+    model = read_cached_model(Path(model_folder))
+    path = detect_for_observation(model, reconstruction, spec, base_dir, ifc_path,
+                                  Path(folder) / "as_built_computed.csv")
+    get_run_logger().info("%s: as-built status computed from the reconstruction's points", date)
+    return str(path)
+
+
 @task(cache_policy=NO_CACHE, task_run_name="select-{date}")
 def select_elements(model_folder: str, schedule: Schedule | None, as_built: str | None, date: str,
                     folder: str) -> dict:

@@ -30,6 +30,7 @@ def run_sfm(image_dir: str | Path, work_dir: str | Path, camera: Camera | None =
     """
     import pycolmap
 
+    pycolmap.logging.minloglevel = 2  # COLMAP's per-image INFO lines would drown the run's own output
     image_dir, work_dir = Path(image_dir), Path(work_dir)
     if work_dir.exists():
         shutil.rmtree(work_dir)

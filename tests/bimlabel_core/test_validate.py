@@ -158,10 +158,13 @@ def test_an_image_without_manual_labels_counts_its_auto_labels_as_extra_and_has_
     assert (s["count"], s["extra"], s["p_o_mean"], s["per_category"]) == (0, 1, None, {})
 
 
-def test_a_compressed_rle_that_does_not_fill_the_image_is_a_value_error_naming_the_annotation():
+@pytest.mark.parametrize("counts", [_rle(_rect(10, 50, 10, 50, (60, 80)))["counts"], "", "P", "~~"],
+                         ids=["another_size", "empty", "unterminated", "not_leb128"])
+def test_a_malformed_compressed_rle_is_a_value_error_naming_the_annotation(counts):
+    # pycocotools itself would loop forever (counts short of h x w) or read past the string's end
     manual = _doc({"a.jpg": [(_rect(10, 50, 10, 50), "wall", None)]})
-    manual["annotations"][0]["segmentation"]["counts"] = _rle(_rect(10, 50, 10, 50, (60, 80)))["counts"]
-    with pytest.raises(ValueError, match="manual annotation 1"):
+    manual["annotations"][0]["segmentation"]["counts"] = counts
+    with pytest.raises(ValueError, match="manual: image .a.jpg., annotation 1: compressed RLE"):
         validate_labels(_doc({"a.jpg": [(_rect(10, 50, 10, 50), "wall", None)]}), manual)
 
 

@@ -164,3 +164,37 @@ def test_a_wrong_smb_password_is_one_line_and_exit_2(truth_site, smb_server, tmp
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "refused the login" in lines[0] and wrong not in result.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_validate_json_of_a_dataset_against_itself_is_perfect(clean_run):
+    out, _, _ = clean_run
+    path = out / "demo_truth" / "dataset" / "annotations" / "instances_train.json"
+    result = bimlabel("validate", path, path, "--json")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    assert {"count", "p_o_mean", "p_o_min", "p_o_max", "iou_mean"} <= set(summary)
+    assert summary["count"] == len(json.loads(path.read_text())["annotations"]) > 0
+    assert summary["p_o_min"] == summary["p_o_mean"] == summary["iou_mean"] == 1.0
+
+
+def test_validate_bad_input_exits_2_naming_the_file(tmp_path):
+    bad = tmp_path / "labels.json"
+    bad.write_text("{not json")
+    result = bimlabel("validate", bad, bad)
+    assert result.returncode == 2 and "labels.json" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_crops_per_label_when_the_site_asks_for_them(truth_site, tmp_path):
+    site_dir = tmp_path / "site"
+    shutil.copytree(truth_site.parent, site_dir)
+    site = site_dir / "truth.toml"
+    site.write_text(site.read_text().replace("min_visible_px = 100", "min_visible_px = 100\ncrops = true")
+                    .replace("date = 2026-06-15", "date = 2026-06-16", 0))
+    result = bimlabel("label", site, "--out", tmp_path / "out", "--quiet", "--date", "2026-04-15")
+    assert result.returncode == 0, result.stderr
+    crops = tmp_path / "out" / "demo_truth" / "crops"
+    documents = [json.loads(p.read_text()) for p in
+                 (tmp_path / "out" / "demo_truth" / "dataset" / "annotations").glob("instances_*.json")]
+    labels = sum(len(d["annotations"]) for d in documents)
+    assert {p.name for p in crops.iterdir()} <= {"column", "wall", "slab", "stair", "beam", "formwork"}
+    assert len(list(crops.rglob("*.jpg"))) == labels > 0
