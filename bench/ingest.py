@@ -27,6 +27,18 @@ def bench_ingest(quick: bool = False) -> Path:
         seconds = time.perf_counter() - start
         rows[kernel] = {"elements": model.num_elements, "triangles": int(len(model.faces)), "seconds": seconds,
                         "elements_per_s": model.num_elements / seconds}
+    with tempfile.TemporaryDirectory() as folder:
+        from bimlabel_core.synth.ifc_builder import ModelBuilder, frame_building
+
+        builder = ModelBuilder.new(length_unit="MILLIMETRE")
+        frame_building(builder, bays=(12, 8), storeys=6)
+        frame = builder.write(Path(folder) / "frame.ifc")
+        for kernel in KERNELS:
+            start = time.perf_counter()
+            model = read_models([frame], IngestSettings(geometry_library=kernel))
+            seconds = time.perf_counter() - start
+            rows[f"generated_frame/{kernel}"] = {"elements": model.num_elements, "triangles": int(len(model.faces)),
+                                                 "seconds": seconds, "elements_per_s": model.num_elements / seconds}
     with tempfile.TemporaryDirectory() as cache:
         load_model(files, IngestSettings(), Path(cache))
         start = time.perf_counter()

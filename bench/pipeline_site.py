@@ -1,4 +1,4 @@
-"""The pipeline benchmark's site, made on the fly: a ~100k-triangle frame IFC, one 20 MP JPEG hard-linked
+"""The pipeline benchmark's site, made on the fly: a ~100k-triangle frame IFC, one 20 MP JPEG copied
 under every photo name on a real Samba share (127.0.0.1 only), a COLMAP text model with known poses.
 
 The model is `frame_building` closed by solid south and east walls, then written again with every
@@ -55,7 +55,7 @@ def camera_of(spec: SiteSpec) -> Camera:
 
 
 def write_dense_model(path: Path, spec: SiteSpec) -> dict:
-    """The frame IFC of ~spec.target_triangles triangles; returns {"base_triangles", "triangles", "n"}."""
+    """The frame IFC of ~spec.target_triangles triangles; returns what was written (counts, bbox_m)."""
     import ifcopenshell.api
 
     from bimlabel_core.ifc_model import read_models
@@ -92,7 +92,7 @@ def write_dense_model(path: Path, spec: SiteSpec) -> dict:
     dense.write(path)
     base_path.unlink()
     return {"base_triangles": int(len(base.faces)), "triangles_written": total, "elements": base.num_elements,
-            "split": n}
+            "split": n, "bbox_m": base.bbox_m().tolist()}
 
 
 def _close_facades(builder, bays: tuple[int, int], storeys: int, bay_m: float = 5.0, storey_m: float = 3.0,
@@ -133,10 +133,10 @@ def facade_orbit(bbox_m: np.ndarray, spec: SiteSpec) -> list[np.ndarray]:
     centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0])
     half = np.array([(x1 - x0) / 2, (y1 - y0) / 2])
     rings = len(spec.ring_heights_m)
+    per_ring = -(-spec.photos // rings)
     poses = []
     for k in range(spec.photos):
         ring, step = k % rings, k // rings
-        per_ring = -(-spec.photos // rings)
         angle = 2 * np.pi * (step + ring / rings) / per_ring
         direction = np.array([np.cos(angle), np.sin(angle)])
         reach = min(half[a] / abs(direction[a]) if abs(direction[a]) > 1e-9 else np.inf for a in range(2))
@@ -180,17 +180,15 @@ def write_jpeg(path: Path, spec: SiteSpec, seed: int = 0) -> int:
     return len(buffer)
 
 
-def link_photos(jpeg: Path, folder: Path, names: list[str]) -> None:
-    """Every name in folder as a hard link of one JPEG (a copy where links fail)."""
+def copy_photos(jpeg: Path, folder: Path, names: list[str]) -> None:
+    """Every name in folder as its own copy of one JPEG.
+
+    Not hard links: fsspec's SMB filesystem opens files with exclusive share access (its default
+    share_access=None), so two fetch threads opening one inode under two names get
+    STATUS_SHARING_VIOLATION, which bimlabel_core.fetch treats as permanent (EPERM, no retry)."""
     folder.mkdir(parents=True, exist_ok=True)
     for name in names:
-        target = folder / name
-        if target.exists():
-            target.unlink()
-        try:
-            os.link(jpeg, target)
-        except OSError:
-            shutil.copy2(jpeg, target)
+        shutil.copyfile(jpeg, folder / name)
 
 
 def write_site_file(folder: Path, name: str, model: Path, images_url: str, reconstruction: Path,

@@ -143,7 +143,7 @@ def test_different_geometry_under_one_global_id_is_an_error_unless_a_file_wins(t
 
 
 def test_cache_hit_is_fast_and_equal(shared_data, tmp_path):
-    paths = [shared_data / "ifc" / "samples" / "duplex.ifc"]
+    paths = [shared_data / "ifc" / "samples" / "tekla_mini_project.ifc"]  # ~8 s cold: a robust ratio
     settings = IngestSettings()
     start = time.perf_counter()
     first = load_model(paths, settings, tmp_path)
