@@ -26,3 +26,33 @@ def painter_render(vertices_m, faces, face_element, k_matrix, cam_from_world, wi
     for f in order:
         cv2.fillPoly(index, [scaled[f]], int(elements[f]), lineType=cv2.LINE_8, shift=shift)
     return index
+
+
+def painter_numpy(vertices_m, faces, face_element, k_matrix, cam_from_world, width, height):
+    """The same painter's order, each triangle filled with numpy (pixel-centre inside test over its
+    box): the plain-numpy reference of the issue."""
+    rotation, t = cam_from_world[:, :3], cam_from_world[:, 3]
+    cam = vertices_m.astype(np.float64) @ rotation.T + t
+    tri = cam[faces]
+    in_front = (tri[:, :, 2] > 0.05).all(axis=1)
+    tri, elements = tri[in_front], face_element[in_front]
+    pix = tri @ k_matrix.T
+    pix = pix[:, :, :2] / pix[:, :, 2:3]
+    order = np.argsort(-tri[:, :, 2].mean(axis=1), kind="stable")
+    index = np.full((height, width), -1, np.int32)
+    for f in order:
+        p = pix[f]
+        x0, y0 = np.maximum(np.floor(p.min(axis=0) - 0.5).astype(int), 0)
+        x1, y1 = np.minimum(np.ceil(p.max(axis=0) + 0.5).astype(int), [width, height])
+        if x0 >= x1 or y0 >= y1:
+            continue
+        xs, ys = np.meshgrid(np.arange(x0, x1) + 0.5, np.arange(y0, y1) + 0.5)
+        (ax, ay), (bx, by), (cx, cy) = p
+        d = (by - cy) * (ax - cx) + (cx - bx) * (ay - cy)
+        if d == 0:
+            continue
+        l1 = ((by - cy) * (xs - cx) + (cx - bx) * (ys - cy)) / d
+        l2 = ((cy - ay) * (xs - cx) + (ax - cx) * (ys - cy)) / d
+        inside = (l1 >= 0) & (l2 >= 0) & (l1 + l2 <= 1)
+        index[y0:y1, x0:x1][inside] = elements[f]
+    return index

@@ -204,6 +204,26 @@ def write_site_file(folder: Path, name: str, model: Path, images_url: str, recon
     return path
 
 
+def samba_server_cpu_s(server) -> float:
+    """CPU seconds of smbd so far: its process group now, and its children already reaped."""
+    tick = os.sysconf("SC_CLK_TCK")
+    group = server._process.pid
+    total = 0
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == group:  # fields[2] is the process group; utime, stime at 11, 12
+            total += int(fields[11]) + int(fields[12])
+            if int(entry) == group:  # cutime, cstime: the connection children it reaped
+                total += int(fields[13]) + int(fields[14])
+    return total / tick
+
+
 @contextmanager
 def samba_share() -> Iterator:
     """A real smbd on 127.0.0.1 (tests/smb_server.py's SambaServer and config) with its own user and port.

@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 from bench.common import median_time, peak_rss_mb, write_result
-from bench.painter import painter_render
+from bench.painter import painter_numpy, painter_render
 from bimlabel_core.camera_models import Camera
 from bimlabel_core.labels import extract_labels
 from bimlabel_core.render.base import Scene, get_renderer
@@ -87,6 +87,9 @@ def bench_render(quick: bool = False) -> dict:
         start = time.perf_counter()
         painter_render(scene.vertices_m, scene.faces, scene.face_element, k_matrix, POSE, width, height)
         t_painter = time.perf_counter() - start
+        start = time.perf_counter()
+        painter_numpy(scene.vertices_m, scene.faces, scene.face_element, k_matrix, POSE, width, height)
+        t_numpy = time.perf_counter() - start
         reference = get_renderer("reference", scene)
         start = time.perf_counter()
         reference.render(cam, POSE)
@@ -96,8 +99,9 @@ def bench_render(quick: bool = False) -> dict:
         t_labels = median_time(lambda r=rendering: extract_labels(r.element_index), repeat=repeat)
         t_full = median_time(lambda c=cam, v=visible: numba.full_silhouette_px(c, POSE, v), repeat=repeat)
         rows[f"{width}x{height}"] = {
-            "triangles": len(scene.faces), "numba_s": t_numba, "painter_s": t_painter, "embree_s": t_embree,
-            "speedup_vs_painter": t_painter / t_numba, "speedup_vs_embree": t_embree / t_numba,
+            "triangles": len(scene.faces), "numba_s": t_numba, "painter_cv2_s": t_painter,
+            "painter_numpy_s": t_numpy, "embree_s": t_embree, "speedup_vs_painter_numpy": t_numpy / t_numba,
+            "speedup_vs_painter_cv2": t_painter / t_numba, "speedup_vs_embree": t_embree / t_numba,
             "visible_elements": len(visible), "labels_s": t_labels, "px_count_all_s": t_full,
         }
     big = frame_scene(1_000_000)

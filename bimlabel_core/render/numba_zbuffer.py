@@ -64,9 +64,11 @@ class _Rays:
                 uu, vv = np.meshgrid(cols, rows)
                 pts = np.stack([uu.ravel(), vv.ravel()], axis=1)
                 self.corners = cam_from_img(camera, pts).reshape(len(rows), len(cols), 2)
+        # row boxes only where they are used: the main pass of a distorted camera (not the canvas)
+        with_rows = self.mode == 1 and not (self.mx or self.my)
         bounds, self.rows = _tile_bounds(self.mode, self.affine, self.grid, self.corners, self.canvas_h,
                                          self.canvas_w, self.mx, self.my, self.height, self.width, self.tiles_h,
-                                         self.tiles_w)
+                                         self.tiles_w, with_rows)
         self.nodes, self.level_info = _pyramid(bounds)
 
 
@@ -186,12 +188,13 @@ def _ray(mode, affine, grid, corners, r, c, mx, my, height, width):
 
 
 @numba.njit(cache=True, parallel=True)
-def _tile_bounds(mode, affine, grid, corners, canvas_h, canvas_w, mx, my, height, width, tiles_h, tiles_w):
+def _tile_bounds(mode, affine, grid, corners, canvas_h, canvas_w, mx, my, height, width, tiles_h, tiles_w,
+                 with_rows):
     """Ray boxes (xmin, xmax, ymin, ymax) of every tile, and of every tile's row of pixels (rows), so a
     face can skip the rows of a tile its box or edges miss (float32: only compared, never interpolated;
     widened by one float32 step so the boxes stay conservative)."""
     bounds = np.empty((tiles_h, tiles_w, 4))
-    rows = np.empty((tiles_h * TILE, tiles_w, 4), np.float32)
+    rows = np.empty((tiles_h * TILE if with_rows else 1, tiles_w if with_rows else 1, 4), np.float32)
     for ti in numba.prange(tiles_h):
         for tj in range(tiles_w):
             x0, x1, y0, y1 = np.inf, -np.inf, np.inf, -np.inf
@@ -203,6 +206,8 @@ def _tile_bounds(mode, affine, grid, corners, canvas_h, canvas_w, mx, my, height
                         if np.isfinite(x) and np.isfinite(y):
                             rx0, rx1, ry0, ry1 = min(rx0, x), max(rx1, x), min(ry0, y), max(ry1, y)
                 x0, x1, y0, y1 = min(x0, rx0), max(x1, rx1), min(y0, ry0), max(y1, ry1)
+                if not with_rows:
+                    continue
                 rows[r, tj, 0] = np.nextafter(np.float32(rx0), np.float32(-np.inf))
                 rows[r, tj, 1] = np.nextafter(np.float32(rx1), np.float32(np.inf))
                 rows[r, tj, 2] = np.nextafter(np.float32(ry0), np.float32(-np.inf))
