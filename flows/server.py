@@ -20,6 +20,10 @@ DEFAULT_PORT = 4200
 
 
 def state_file() -> Path:
+    """Where the running server is recorded: beside Prefect's own home when PREFECT_HOME is set (so a
+    separate Prefect home never picks up another's server), else in the user's state folder."""
+    if os.environ.get("PREFECT_HOME"):
+        return Path(os.environ["PREFECT_HOME"]) / "bimlabel-server.json"
     base = Path(os.environ.get("XDG_STATE_HOME", Path.home() / ".local" / "state"))
     return base / "bimlabel" / "server.json"
 

@@ -40,3 +40,19 @@ def schependomlaan_model(schependomlaan_files):
 
 # the real Samba server fixture (tests/smb_server.py)
 from tests.smb_server import smb_server  # noqa: E402, F401
+
+
+@pytest.fixture(scope="session", autouse=True)
+def private_prefect_home(tmp_path_factory):
+    """Flows in tests use their own Prefect database, never the user's ~/.prefect (another Prefect
+    version may have migrated that one); subprocesses inherit it through the environment."""
+    home = tmp_path_factory.mktemp("prefect-home")
+    previous = {k: os.environ.get(k) for k in ("PREFECT_HOME", "PREFECT_API_URL")}
+    os.environ["PREFECT_HOME"] = str(home)
+    os.environ.pop("PREFECT_API_URL", None)
+    yield home
+    for key, value in previous.items():
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = value

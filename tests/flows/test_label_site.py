@@ -198,3 +198,27 @@ def test_crops_per_label_when_the_site_asks_for_them(truth_site, tmp_path):
     labels = sum(len(d["annotations"]) for d in documents)
     assert {p.name for p in crops.iterdir()} <= {"column", "wall", "slab", "stair", "beam", "formwork"}
     assert len(list(crops.rglob("*.jpg"))) == labels > 0
+
+
+def test_smbd_killed_during_the_download_then_restarted_finishes_like_a_clean_run(clean_run, truth_site,
+                                                                                  smb_server, tmp_path):
+    import threading
+
+    site = smb_site(truth_site, smb_server, tmp_path / "site")
+    out = tmp_path / "out"
+    cache = out / "demo_truth" / "cache" / "images"
+
+    def kill_when_photos_arrive():
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not list(cache.rglob("*.jpg")):
+            time.sleep(0.02)
+        smb_server.kill()
+        time.sleep(1.0)
+        smb_server.restart()
+
+    killer = threading.Thread(target=kill_when_photos_arrive)
+    killer.start()
+    result = bimlabel("label", site, "--out", out, "--quiet", env={"BIMLABEL_SMB_PASSWORD": smb_server.password})
+    killer.join()
+    assert result.returncode == 0, result.stdout + result.stderr[-3000:]
+    assert tree_digest(out / "demo_truth" / "dataset") == tree_digest(clean_run[0] / "demo_truth" / "dataset")

@@ -1,0 +1,345 @@
+"""The paper's workload end to end: `bimlabel label` on a generated site with photos on a real SMB share.
+
+A ~100k-triangle frame model, N photos of 5472 x 3648 on smbd at 127.0.0.1 (1,300, or 130 with quick),
+one OPENCV camera, everything due. Measured per run of the CLI (a subprocess): wall time, photos/s,
+bytes fetched, CPU time and peak memory of its process tree, and Prefect's task timings read from the
+run's own API database (a private PREFECT_HOME). Runs: a small site (memory against image count, and
+a warm-up), the full site, a rerun with nothing changed, other batch sizes; then a profile of one batch
+of photos in this process, per core function.
+"""
+
+from __future__ import annotations
+
+import cProfile
+import datetime as dt
+import json
+import os
+import pstats
+import re
+import shutil
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.common import write_result
+from bench.pipeline_site import (
+    OBSERVATION_DATE,
+    SiteSpec,
+    camera_of,
+    copy_photos,
+    facade_orbit,
+    samba_server_cpu_s,
+    samba_share,
+    write_dense_model,
+    write_jpeg,
+    write_reconstruction,
+    write_site_file,
+)
+
+SITE_NAME = "bench"
+PASSWORD_ENV = "BIMLABEL_SMB_PASSWORD"
+GOALS = {"full_workload_s": 720, "images_per_s_20mp": 1.8, "peak_memory_mb": 2048}
+"""Goals reported beside the figures (not asserted): 1,300 photos in <= 12 min on 2 cores, <= 2 GB."""
+PROFILE_PHOTOS = 4
+PROFILED = {
+    "silhouette_kernel": "_silhouette_kernel", "render_kernel": "_render_kernel", "tile_ranges": "_tile_ranges",
+    "setup_triangles": "_setup_triangles", "camera_rays_setup": "_camera_rays", "extract_labels": "extract_labels",
+    "png_lookup": "_lookup", "png_encode": "imencode", "overlay_jpg": "write_overlay_jpg",
+    "visible_histogram": "visible_counts", "image_size": "image_size", "label_one": "_label_one",
+}
+"""Profile rows: name -> function name as cProfile reports it (cumulative seconds)."""
+
+
+def bench_pipeline(quick: bool = False, batch_sizes: tuple[int, ...] = (64,)) -> Path:
+    photos = 130 if quick else 1300
+    spec, small = SiteSpec(photos=photos), SiteSpec(photos=photos // 10)
+    work = Path(tempfile.mkdtemp(prefix="bimlabel-bench-pipeline-"))
+    result: dict = {"photos": photos, "image_size": [spec.width, spec.height], "goals": GOALS,
+                    "note": "2 shared cores: other users' load is in machine.load_*; smbd on loopback serves "
+                            "from the page cache, so fetch times are the SMB software path, not a NAS's disks"}
+    try:
+        model = work / "model" / "frame.ifc"
+        written = write_dense_model(model, spec)
+        bbox = np.array(written.pop("bbox_m"))
+        result["model"] = {**written, **_inspect(model)}
+        names = [f"IMG_{k:05d}.jpg" for k in range(photos)]
+        poses = facade_orbit(bbox, spec)
+        with samba_share() as server:
+            jpeg = server.base / "source.jpg"
+            result["jpeg_bytes"] = write_jpeg(jpeg, spec)
+            copy_photos(jpeg, server.root / SITE_NAME / OBSERVATION_DATE, names)
+            jpeg.unlink()
+            url = server.url(SITE_NAME, OBSERVATION_DATE)
+            sites = {}
+            for label, count in (("small", small.photos), ("full", photos)):
+                folder = work / f"site-{label}"
+                shutil.copytree(model.parent, folder / "model")
+                sparse = write_reconstruction(folder / "sparse", camera_of(spec), names[:count], poses[:count])
+                sites[label] = write_site_file(folder, SITE_NAME, folder / "model" / model.name, url, sparse,
+                                               server.username, PASSWORD_ENV)
+            env = _run_env(server.password, work / "prefect-home")
+            runs: dict = {}
+
+            def run(key: str, site: Path, out: Path, count: int, **options) -> dict:
+                print(f"pipeline: {key} ({count} photos)", flush=True)
+                runs[key] = label_run(site, out, env, count, server, work / f"{key}.log", **options)
+                print(f"pipeline: {key}: {runs[key]['wall_s']:.1f} s, exit {runs[key]['exit_code']}", flush=True)
+                return runs[key]
+
+            run("small", sites["small"], work / "out-small", small.photos)
+            shutil.rmtree(work / "out-small")
+            main = run("fresh", sites["full"], work / "out", photos)
+            run("rerun", sites["full"], work / "out", photos, quiet=True)
+            result["label_profile"] = profile_label_batch(work / "out" / SITE_NAME, names[:PROFILE_PHOTOS])
+            shutil.rmtree(work / "out")
+            for size in batch_sizes:
+                run(f"batch_{size}", sites["full"], work / f"out-{size}", photos, batch_size=size)
+                shutil.rmtree(work / f"out-{size}")
+        result["runs"] = runs
+        result["labels_per_photo"] = round(main["labels"] / max(1, main["labelled_photos"]), 1)
+        result["memory_vs_images"] = {str(small.photos): runs["small"]["peak_tree_rss_mb"],
+                                      str(photos): main["peak_tree_rss_mb"]}
+        result["extrapolated_1300"] = _extrapolate(runs["small"], main, small.photos, photos, 1300)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return write_result("pipeline", result)
+
+
+def _run_env(password: str, prefect_home: Path) -> dict:
+    """The CLI's environment: the SMB password, a private Prefect home (its own API database, no
+    one else's runs in it), and no PREFECT_API_URL (the default: an ephemeral local API)."""
+    prefect_home.mkdir(parents=True, exist_ok=True)
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    return {**env, PASSWORD_ENV: password, "PREFECT_HOME": str(prefect_home), "PYTHONUNBUFFERED": "1"}
+
+
+def _inspect(model: Path) -> dict:
+    """`bimlabel inspect --json` of the model: what the normal ingestion path makes of it."""
+    done = subprocess.run([sys.executable, "-m", "flows.cli", "inspect", str(model), "--json"], capture_output=True,
+                          text=True, check=True)
+    summary = json.loads(done.stdout)
+    return {"inspect_triangles": summary["triangles"], "inspect_elements": summary["elements"],
+            "by_category": summary["by_category"]}
+
+
+def label_run(site: Path, out: Path, env: dict, photos: int, server, log_path: Path, quiet: bool = False,
+              batch_size: int | None = None) -> dict:
+    """One `python -m flows.cli label` subprocess, measured."""
+    command = [sys.executable, "-m", "flows.cli", "label", str(site), "--out", str(out)]
+    command += ["--quiet"] if quiet else []
+    command += ["--batch-size", str(batch_size)] if batch_size else []
+    before_cpu, smbd_before, load_before = _children_cpu_s(), samba_server_cpu_s(server), os.getloadavg()[0]
+    started_utc = dt.datetime.now(dt.UTC).replace(tzinfo=None)
+    start = time.perf_counter()
+    with open(log_path, "w") as log:
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
+        memory = TreeMemory(process.pid)
+        memory.start()
+        exit_code = process.wait()
+        memory.stop()
+    wall = time.perf_counter() - start
+    cpu = _children_cpu_s() - before_cpu
+    text = log_path.read_text(errors="replace")
+    report_path = out / SITE_NAME / "report" / "run.json"
+    report = json.loads(report_path.read_text()) if report_path.is_file() else {"observations": []}
+    labelled = sum(o["labelled_photos"] for o in report["observations"])
+    fetched = [int(b) for b in re.findall(r"fetched \d+ photos \((\d+) bytes\)", text)]
+    result = {
+        "exit_code": exit_code, "wall_s": round(wall, 2), "photos": photos, "labelled_photos": labelled,
+        "labels": sum(o["labels"] for o in report["observations"]),
+        "failed": sum(len(o["failed"]) for o in report["observations"]),
+        "cached_batches": sum(o["cached_batches"] for o in report["observations"]),
+        "images_per_s": round(photos / wall, 3),
+        "cpu_s": round(cpu, 1), "cpu_cores_busy": round(cpu / wall, 2),
+        "smbd_cpu_s": round(samba_server_cpu_s(server) - smbd_before, 1),
+        "load_1m_before": round(load_before, 2), "load_1m_after": round(os.getloadavg()[0], 2),
+        "bytes_fetched_log": sum(fetched) if not quiet else None,
+        "bytes_in_photo_cache": _folder_bytes(out / SITE_NAME / "cache" / "images"),
+        **memory.figures(),
+        "stages": prefect_stages(Path(env["PREFECT_HOME"]) / "prefect.db", started_utc, wall),
+    }
+    if exit_code not in (0, 1):
+        result["log_tail"] = text[-2000:]
+    return result
+
+
+def _children_cpu_s() -> float:
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _folder_bytes(folder: Path) -> int:
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) if folder.is_dir() else 0
+
+
+class TreeMemory:
+    """Polls /proc for a process and all its descendants: the largest sum of their VmRSS (the tree's
+    peak, sampled every interval_s) and each process's own VmHWM (exact) as last seen."""
+
+    def __init__(self, pid: int, interval_s: float = 0.2):
+        self.pid, self.interval_s = pid, interval_s
+        self.peak_sum_kb = 0
+        self.hwm_kb: dict[int, tuple[str, int]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._poll, daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _poll(self) -> None:
+        while not self._stop.is_set():
+            total = 0
+            for pid in _descendants(self.pid):
+                status = _status(pid)
+                if not status:
+                    continue
+                total += status.get("VmRSS", 0)
+                self.hwm_kb[pid] = (status.get("Name", "?"), max(status.get("VmHWM", 0),
+                                                                 self.hwm_kb.get(pid, ("", 0))[1]))
+            self.peak_sum_kb = max(self.peak_sum_kb, total)
+            self._stop.wait(self.interval_s)
+
+    def figures(self) -> dict:
+        main = self.hwm_kb.get(self.pid, ("", 0))[1]
+        others = sorted(((name, kb) for pid, (name, kb) in self.hwm_kb.items() if pid != self.pid),
+                        key=lambda item: -item[1])
+        return {"peak_tree_rss_mb": round(self.peak_sum_kb / 1024, 1), "peak_cli_hwm_mb": round(main / 1024, 1),
+                "peak_children_hwm_mb": {f"{name}#{k}": round(kb / 1024, 1) for k, (name, kb) in enumerate(others[:4])}}
+
+
+def _descendants(root: int) -> list[int]:
+    parents: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as fh:
+                ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        parents.setdefault(ppid, []).append(int(entry))
+    found, stack = [], [root]
+    while stack:
+        pid = stack.pop()
+        found.append(pid)
+        stack.extend(parents.get(pid, []))
+    return found
+
+
+def _status(pid: int) -> dict:
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            lines = fh.read().splitlines()
+    except OSError:
+        return {}
+    out: dict = {}
+    for line in lines:
+        key, _, value = line.partition(":")
+        if key == "Name":
+            out[key] = value.strip()
+        elif key in ("VmRSS", "VmHWM"):
+            out[key] = int(value.split()[0])
+    return out
+
+
+def prefect_stages(database: Path, since_utc: dt.datetime, wall_s: float) -> dict:
+    """Task runs of the run that started at since_utc, from Prefect's API database: per stage (task name
+    without its batch suffix) the count, summed and mean duration, and the span first start to last end;
+    plus the CLI's start-up before the flow began and the wind-down after it ended, seconds."""
+    if not database.is_file():
+        return {}
+    with sqlite3.connect(f"file:{database}?mode=ro", uri=True) as db:
+        tasks = db.execute("SELECT name, start_time, end_time FROM task_run WHERE start_time >= ? "
+                           "AND end_time IS NOT NULL", (since_utc.isoformat(" "),)).fetchall()
+        flows = db.execute("SELECT name, start_time, end_time FROM flow_run WHERE start_time >= ? "
+                           "AND end_time IS NOT NULL ORDER BY start_time", (since_utc.isoformat(" "),)).fetchall()
+    stages: dict = {}
+    for name, start, end in tasks:
+        if name.startswith("label-observation"):
+            continue  # the subflow's own task run
+        stage = re.sub(r"-(\d{4}-\d{2}-\d{2}|smb://.*|[a-z0-9_]+-\d{4}-\d{2}-\d{2}-\d{4})$", "", name)
+        t0, t1 = _utc(start), _utc(end)
+        entry = stages.setdefault(stage, {"tasks": 0, "sum_s": 0.0, "first": t0, "last": t1})
+        entry["tasks"] += 1
+        entry["sum_s"] += t1 - t0
+        entry["first"], entry["last"] = min(entry["first"], t0), max(entry["last"], t1)
+    out: dict = {}
+    for stage, entry in sorted(stages.items(), key=lambda item: item[1]["first"]):
+        out[stage] = {"tasks": entry["tasks"], "sum_s": round(entry["sum_s"], 2),
+                      "mean_s": round(entry["sum_s"] / entry["tasks"], 3),
+                      "span_s": round(entry["last"] - entry["first"], 2)}
+    if flows:
+        begin = min(_utc(f[1]) for f in flows)
+        end = max(_utc(f[2]) for f in flows)
+        since = since_utc.replace(tzinfo=dt.UTC).timestamp()
+        out["cli_startup_s"] = round(begin - since, 2)
+        out["flow_s"] = round(end - begin, 2)
+        out["cli_wind_down_s"] = round(wall_s - (end - since), 2)
+    return out
+
+
+def _utc(text: str) -> float:
+    return dt.datetime.fromisoformat(text).replace(tzinfo=dt.UTC).timestamp()
+
+
+def profile_label_batch(site_out: Path, names: list[str]) -> dict:
+    """`run_label_job` on a few already fetched photos in this process, under cProfile: seconds per
+    core function (cumulative), the one-off per-camera set-up separated from the per-photo work."""
+    from bimlabel_core.categories import CategoryConfig
+    from bimlabel_core.label_batch import LabelJob, run_label_job
+
+    cache = site_out / "cache"
+    folder = cache / "observations" / OBSERVATION_DATE
+    job = LabelJob(model_folder=str(next((cache / "models").glob("bim-*"))),
+                   states_path=str(folder / "states.parquet"), cameras_path=str(folder / "cameras.parquet"),
+                   image_names=tuple(names), images_dir=str(cache / "images" / OBSERVATION_DATE),
+                   observation_date=OBSERVATION_DATE, site=SITE_NAME, categories=CategoryConfig().categories,
+                   overlay_names=tuple(names[:1]))
+    out = Path(tempfile.mkdtemp(prefix="bimlabel-bench-profile-"))
+    profile = cProfile.Profile()
+    try:
+        start = time.perf_counter()
+        profile.runcall(run_label_job, job, out / "batch")
+        total = time.perf_counter() - start
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    stats = pstats.Stats(profile).stats
+    seconds = {key: 0.0 for key in PROFILED}
+    for (_, _, function), (_, _, _, cumulative, _) in stats.items():
+        for key, wanted in PROFILED.items():
+            if function == wanted or function.endswith((f" {wanted}>", f".{wanted}>")):
+                seconds[key] += cumulative
+    once, overlay = seconds.pop("camera_rays_setup"), seconds.pop("overlay_jpg")
+    per_photo = {k: round(v / len(names), 3) for k, v in seconds.items()}
+    steady = (seconds["label_one"] - once - overlay) / len(names)
+    return {"photos": len(names), "total_s": round(total, 2), "once_per_camera_s": round(once, 2),
+            "overlay_one_photo_s": round(overlay, 2), "steady_per_photo_s": round(steady, 3),
+            "per_photo_s": per_photo}
+
+
+def _extrapolate(small: dict, big: dict, n_small: int, n_big: int, n_target: int) -> dict:
+    """Wall time and memory at n_target photos from the two measured sizes (a straight line)."""
+    slope = (big["wall_s"] - small["wall_s"]) / (n_big - n_small)
+    fixed = small["wall_s"] - slope * n_small
+    wall = fixed + slope * n_target
+    memory_slope = (big["peak_tree_rss_mb"] - small["peak_tree_rss_mb"]) / (n_big - n_small)
+    return {"fixed_s": round(fixed, 1), "per_photo_s": round(slope, 3), "wall_s": round(wall, 1),
+            "images_per_s": round(n_target / wall, 3),
+            "peak_tree_rss_mb": round(big["peak_tree_rss_mb"] + memory_slope * (n_target - n_big), 1)}
+
+
+if __name__ == "__main__":
+    quick = "--quick" in sys.argv
+    print(json.dumps(json.loads(bench_pipeline(quick=quick).read_text()), indent=1))
