@@ -10,16 +10,19 @@ import cv2
 import numpy as np
 
 
-def painter_render(vertices_m, faces, face_element, k_matrix, cam_from_world, width, height):
+def _projected(vertices_m, faces, face_element, k_matrix, cam_from_world):
+    """Triangles wholly in front of the camera: pixels (m, 3, 2), elements, far-to-near order."""
     rotation, t = cam_from_world[:, :3], cam_from_world[:, 3]
-    cam = vertices_m.astype(np.float64) @ rotation.T + t
-    tri = cam[faces]
+    tri = (vertices_m.astype(np.float64) @ rotation.T + t)[faces]
     in_front = (tri[:, :, 2] > 0.05).all(axis=1)
     tri, elements = tri[in_front], face_element[in_front]
     pix = tri @ k_matrix.T
     pix = pix[:, :, :2] / pix[:, :, 2:3]
-    depth = tri[:, :, 2].mean(axis=1)
-    order = np.argsort(-depth, kind="stable")
+    return pix, elements, np.argsort(-tri[:, :, 2].mean(axis=1), kind="stable")
+
+
+def painter_render(vertices_m, faces, face_element, k_matrix, cam_from_world, width, height):
+    pix, elements, order = _projected(vertices_m, faces, face_element, k_matrix, cam_from_world)
     index = np.full((height, width), -1, np.int32)
     shift = 4
     scaled = np.round((pix - 0.5) * (1 << shift)).astype(np.int32)
@@ -31,14 +34,7 @@ def painter_render(vertices_m, faces, face_element, k_matrix, cam_from_world, wi
 def painter_numpy(vertices_m, faces, face_element, k_matrix, cam_from_world, width, height):
     """The same painter's order, each triangle filled with numpy (pixel-centre inside test over its
     box): the plain-numpy reference of the issue."""
-    rotation, t = cam_from_world[:, :3], cam_from_world[:, 3]
-    cam = vertices_m.astype(np.float64) @ rotation.T + t
-    tri = cam[faces]
-    in_front = (tri[:, :, 2] > 0.05).all(axis=1)
-    tri, elements = tri[in_front], face_element[in_front]
-    pix = tri @ k_matrix.T
-    pix = pix[:, :, :2] / pix[:, :, 2:3]
-    order = np.argsort(-tri[:, :, 2].mean(axis=1), kind="stable")
+    pix, elements, order = _projected(vertices_m, faces, face_element, k_matrix, cam_from_world)
     index = np.full((height, width), -1, np.int32)
     for f in order:
         p = pix[f]

@@ -305,9 +305,9 @@ def _tile_ranges(bbox, nodes, level_info):
 
 
 @numba.njit(cache=True, inline="always")
-def _tile_may_hit(nodes, n, t, bx0, bx1, by0, by1):
-    """False when tile n's ray box misses the face's box or lies outside one of its edge planes."""
-    x0, x1, y0, y1 = nodes[n, 0], nodes[n, 1], nodes[n, 2], nodes[n, 3]
+def _box_may_hit(x0, x1, y0, y1, t, bx0, bx1, by0, by1):
+    """False when the ray box [x0, x1] x [y0, y1] misses the face's box or lies outside one of its
+    edge planes (the plane's value is largest at one corner of the box)."""
     if x0 > bx1 or x1 < bx0 or y0 > by1 or y1 < by0:
         return False
     for k in range(3):
@@ -318,15 +318,14 @@ def _tile_may_hit(nodes, n, t, bx0, bx1, by0, by1):
 
 
 @numba.njit(cache=True, inline="always")
+def _tile_may_hit(nodes, n, t, bx0, bx1, by0, by1):
+    return _box_may_hit(nodes[n, 0], nodes[n, 1], nodes[n, 2], nodes[n, 3], t, bx0, bx1, by0, by1)
+
+
+@numba.njit(cache=True, inline="always")
 def _row_may_hit(rows, r, tj, t, bx0, bx1, by0, by1):
-    x0, x1, y0, y1 = rows[r, tj, 0], rows[r, tj, 1], rows[r, tj, 2], rows[r, tj, 3]
-    if x0 > bx1 or x1 < bx0 or y0 > by1 or y1 < by0:
-        return False
-    for k in range(3):
-        a, b, c = t[3 * k], t[3 * k + 1], t[3 * k + 2]
-        if a * (x1 if a > 0 else x0) + b * (y1 if b > 0 else y0) + c < 0.0:
-            return False
-    return True
+    return _box_may_hit(np.float64(rows[r, tj, 0]), np.float64(rows[r, tj, 1]), np.float64(rows[r, tj, 2]),
+                        np.float64(rows[r, tj, 3]), t, bx0, bx1, by0, by1)
 
 
 @numba.njit(cache=True, inline="always")
