@@ -470,3 +470,38 @@ def load_schedule(schedule_csv: str | os.PathLike | None, ifc_paths: Sequence[st
     per_file = [(_ifc_element_tasks(_as_ifc(path)[0], "schedule"), Path(path).name) for path in ifc_paths]
     found = [_schedule(tasks, name) for tasks, name in per_file if any(tasks.values())]
     return merge_schedules(found) if found else None
+
+
+def write_schedule_table(schedule: Schedule, path: str | os.PathLike) -> Path:
+    """The schedule as Parquet (one row per element and task; an element listed without a task has
+    null dates), written atomically; read back with read_schedule_table."""
+    rows = [(gid, t.start, t.finish, t.name, t.temporary) for gid, tasks in schedule.tasks.items() for t in tasks]
+    rows += [(gid, None, None, "", False) for gid, tasks in schedule.tasks.items() if not tasks]
+    table = pa.table({
+        "global_id": pa.array([r[0] for r in rows], pa.string()),
+        "start": pa.array([r[1] for r in rows], pa.date32()), "finish": pa.array([r[2] for r in rows], pa.date32()),
+        "name": pa.array([r[3] for r in rows], pa.string()), "temporary": pa.array([r[4] for r in rows], pa.bool_()),
+    }).replace_schema_metadata({"source": schedule.source})
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    pq.write_table(table, tmp)
+    tmp.replace(path)
+    return path
+
+
+def read_schedule_table(path: str | os.PathLike) -> Schedule:
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    tasks: dict[str, list[Task]] = {}
+    for gid, start, finish, name, temporary in zip(*(table.column(c).to_pylist() for c in
+                                                     ("global_id", "start", "finish", "name", "temporary")),
+                                                   strict=True):
+        tasks.setdefault(gid, [])
+        if start is not None:
+            tasks[gid].append(Task(start, finish, name, temporary))
+    source = (table.schema.metadata or {}).get(b"source", b"").decode()
+    return _schedule(tasks, source)

@@ -19,8 +19,8 @@ from bimlabel_core.categories import CategoryConfig, read_category_config
 from bimlabel_core.dataset_writer import DatasetSettings
 from bimlabel_core.ifc_model import IngestSettings
 from bimlabel_core.label_batch import LabelJob
-from bimlabel_core.schedule import load_schedule
-from bimlabel_core.site import COMPUTED, Observation, Site, is_url, read_site
+from bimlabel_core.schedule import load_schedule, write_schedule_table
+from bimlabel_core.site import COMPUTED, is_url, read_site
 from tasks.fetch import fetch_photos, list_photos, local_input
 from tasks.model import load_model_folder
 from tasks.poses import observation_cameras
@@ -33,16 +33,21 @@ OVERLAYS_PER_OBSERVATION = 8
 
 
 @task(cache_policy=NO_CACHE, task_run_name="schedule")
-def site_schedule(schedule_path: str | None, ifc_paths: list[str]):
-    return load_schedule(schedule_path, ifc_paths)
+def site_schedule(schedule_path: str | None, ifc_paths: list[str], cache_dir: str) -> str | None:
+    """The site's schedule as Parquet in the cache (None: no schedule, everything is due)."""
+    schedule = load_schedule(schedule_path, ifc_paths)
+    return None if schedule is None else str(write_schedule_table(schedule, Path(cache_dir) / "schedule.parquet"))
 
 
 @flow(name="label-observation", flow_run_name="{site_name}-{date}",
       task_runner=ThreadPoolTaskRunner(max_workers=4))
-def label_observation(site: Site, observation: Observation, site_name: str, date: str, model_folder: str,
-                      categories: tuple[str, ...], schedule, ifc_paths: list[str], site_out: str,
-                      backend: str, batch_size: int) -> dict:
-    """One observation: poses, element states, then photo batches (fetch overlapped with rendering)."""
+def label_observation(site_file: str, site_name: str, date: str, model_folder: str, categories: tuple[str, ...],
+                      schedule: str | None, ifc_paths: list[str], site_out: str, backend: str,
+                      batch_size: int) -> dict:
+    """One observation: poses, element states, then photo batches (fetch overlapped with rendering).
+    Parameters are paths and small values (they are stored with the flow run)."""
+    site = read_site(site_file)
+    (observation,) = site.observations_for([date])
     cache = Path(site_out) / "cache"
     folder = cache / "observations" / date
     reconstruction = local_input(observation.reconstruction, site, cache, f"{date}-reconstruction")
@@ -104,12 +109,12 @@ def label_site(site_file: str, out: str = "out", dates: list[str] | None = None,
     ifc_paths = [local_input(p, site, cache, Path(p).name) for p in site.ifc]
     model_folder = load_model_folder(ifc_paths, IngestSettings(categories=config), str(cache / "models"))
     schedule_path = local_input(site.schedule, site, cache, "schedule.csv") if site.schedule else None
-    schedule = site_schedule(schedule_path, ifc_paths)
+    schedule = site_schedule(schedule_path, ifc_paths, str(cache))
     backend = backend or site.render.backend
     batch_size = batch_size or site.render.batch_size
     for observation in site.observations_for(dates):
         date = observation.date.isoformat()
-        label_observation(site, observation, site.name, date, model_folder, config.categories, schedule, ifc_paths,
+        label_observation(str(site.path), site.name, date, model_folder, config.categories, schedule, ifc_paths,
                           str(site_out), backend, batch_size)
     manifests = []
     for observation in site.observations:

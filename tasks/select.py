@@ -10,7 +10,7 @@ from prefect.cache_policies import NO_CACHE
 
 from bimlabel_core.as_built import read_as_built_csv
 from bimlabel_core.cache import read_cached_model
-from bimlabel_core.schedule import Schedule, element_states
+from bimlabel_core.schedule import element_states, read_schedule_table
 
 
 @task(cache_policy=NO_CACHE, task_run_name="as-built-{date}")
@@ -27,10 +27,11 @@ def computed_as_built(model_folder: str, reconstruction: str, spec, base_dir: st
 
 
 @task(cache_policy=NO_CACHE, task_run_name="select-{date}")
-def select_elements(model_folder: str, schedule: Schedule | None, as_built: str | None, date: str,
+def select_elements(model_folder: str, schedule_table: str | None, as_built: str | None, date: str,
                     folder: str) -> dict:
     import datetime as dt
 
+    schedule = read_schedule_table(schedule_table) if schedule_table else None
     model = read_cached_model(Path(model_folder))
     states = element_states(model.column("global_id"), model.column("category"), dt.date.fromisoformat(date),
                             schedule, read_as_built_csv(as_built) if as_built else None)

@@ -298,3 +298,15 @@ def test_ifc2x3_task_times_come_from_the_schedule_time_control():
                        RelatingProcess=task)
     assert schedule_from_ifc(file).tasks_for(wall.GlobalId) == (
         Task(date(2015, 6, 22), date(2015, 6, 26), "Metselwerk"),)
+
+
+def test_a_schedule_survives_its_parquet_table(tmp_path):
+    from datetime import date
+
+    from bimlabel_core.schedule import Schedule, Task, read_schedule_table, write_schedule_table
+
+    schedule = Schedule({"a": (Task(date(2026, 1, 1), date(2026, 2, 1), "pour", False),
+                               Task(date(2026, 3, 1), date(2026, 3, 5), "strip", True)),
+                         "b": ()}, "plan.csv")
+    back = read_schedule_table(write_schedule_table(schedule, tmp_path / "s.parquet"))
+    assert back.tasks == schedule.tasks and back.source == "plan.csv"
