@@ -284,8 +284,14 @@ def write_as_built_csv(result: AsBuiltResult, path: str | os.PathLike,
     return path
 
 
+SPARSE_SFM = DetectionSettings(threshold=0.02, not_built_below=0.001)
+"""Settings for a sparse SfM cloud (a few thousand points): measured on the demo site, built elements
+scored 0 to 0.22 (most above 0.02) and absent ones at most 0.003, so any clear share of matched samples
+confirms an element, and only a well-observed element with essentially no point is taken as absent."""
+
+
 def detect_for_observation(model, reconstruction_dir, spec, base_dir, ifc_path, path: str | os.PathLike,
-                           max_views: int = 60, settings: DetectionSettings = DetectionSettings()) -> Path:
+                           max_views: int = 60, settings: DetectionSettings = SPARSE_SFM) -> Path:
     """Computed as-built status of one observation written to `path` (the contract's CSV plus scores):
     the reconstruction's points in the BIM frame against the whole model, occlusion from depth maps of
     up to `max_views` of its cameras (evenly chosen)."""
