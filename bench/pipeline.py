@@ -3,9 +3,10 @@
 A ~100k-triangle frame model, N photos of 5472 x 3648 on smbd at 127.0.0.1 (1,300, or 130 with quick),
 one OPENCV camera, everything due. Measured per run of the CLI (a subprocess): wall time, photos/s,
 bytes fetched, CPU time and peak memory of its process tree, and Prefect's task timings read from the
-run's own API database (a private PREFECT_HOME). Runs: a small site (memory against image count, and
-a warm-up), the full site, a rerun with nothing changed, other batch sizes; then a profile of one batch
-of photos in this process, per core function.
+run's own API database (a private PREFECT_HOME). Runs: a small site (a tenth of the photos: memory
+against image count, and a warm-up), the full site, reruns with nothing changed, other batch sizes.
+Then, on the fetched photos: a profile of a few photos per core function, and the same photos labelled
+by 1, 2 and 4 concurrent jobs (the flow runs batches on a 4-thread pool).
 """
 
 from __future__ import annotations
@@ -42,11 +43,13 @@ from bench.pipeline_site import (
     write_site_file,
 )
 
+REPO = Path(__file__).resolve().parents[1]
 SITE_NAME = "bench"
 PASSWORD_ENV = "BIMLABEL_SMB_PASSWORD"
 GOALS = {"full_workload_s": 720, "images_per_s_20mp": 1.8, "peak_memory_mb": 2048}
 """Goals reported beside the figures (not asserted): 1,300 photos in <= 12 min on 2 cores, <= 2 GB."""
-PROFILE_PHOTOS = 4
+CONCURRENCY_PHOTOS = 8
+"""Photos (spread over the orbit) of the in-process profile (every 2nd) and concurrency probe."""
 PROFILED = {
     "silhouette_kernel": "_silhouette_kernel", "render_kernel": "_render_kernel", "tile_ranges": "_tile_ranges",
     "setup_triangles": "_setup_triangles", "camera_rays_setup": "_camera_rays", "extract_labels": "extract_labels",
@@ -56,12 +59,14 @@ PROFILED = {
 """Profile rows: name -> function name as cProfile reports it (cumulative seconds)."""
 
 
-def bench_pipeline(quick: bool = False, batch_sizes: tuple[int, ...] = (64,)) -> Path:
+def bench_pipeline(quick: bool = False, batch_sizes: tuple[int, ...] | None = None) -> Path:
+    """quick: 130 photos (else 1,300); batch_sizes: extra runs with --batch-size (default 64, quick only)."""
     photos = 130 if quick else 1300
+    batch_sizes = ((64,) if quick else ()) if batch_sizes is None else batch_sizes
     spec, small = SiteSpec(photos=photos), SiteSpec(photos=photos // 10)
     work = Path(tempfile.mkdtemp(prefix="bimlabel-bench-pipeline-"))
     result: dict = {"photos": photos, "image_size": [spec.width, spec.height], "goals": GOALS,
-                    "note": "2 shared cores: other users' load is in machine.load_*; smbd on loopback serves "
+                    "note": "2 shared cores: other users' load is in load_1m_* per run; smbd on loopback serves "
                             "from the page cache, so fetch times are the SMB software path, not a NAS's disks"}
     try:
         model = work / "model" / "frame.ifc"
@@ -86,26 +91,36 @@ def bench_pipeline(quick: bool = False, batch_sizes: tuple[int, ...] = (64,)) ->
             env = _run_env(server.password, work / "prefect-home")
             runs: dict = {}
 
-            def run(key: str, site: Path, out: Path, count: int, **options) -> dict:
+            def run(key: str, site: str, out: str, **options) -> dict:
+                count = small.photos if site == "small" else photos
                 print(f"pipeline: {key} ({count} photos)", flush=True)
-                runs[key] = label_run(site, out, env, count, server, work / f"{key}.log", **options)
+                runs[key] = label_run(sites[site], work / out, env, count, server, work / f"{key}.log", **options)
                 print(f"pipeline: {key}: {runs[key]['wall_s']:.1f} s, exit {runs[key]['exit_code']}", flush=True)
                 return runs[key]
 
-            run("small", sites["small"], work / "out-small", small.photos)
-            shutil.rmtree(work / "out-small")
-            main = run("fresh", sites["full"], work / "out", photos)
-            run("rerun", sites["full"], work / "out", photos, quiet=True)
-            result["label_profile"] = profile_label_batch(work / "out" / SITE_NAME, names[:PROFILE_PHOTOS])
-            shutil.rmtree(work / "out")
+            run("small", "small", "out-small")  # also warms the numba and page caches
+            run("small_rerun", "small", "out-small", quiet=True)
+            run("small_batch_4", "small", "out-small-4", batch_size=4)  # 4 batches: the concurrency of "fresh"
+            main = run("fresh", "full", "out")
+            run("rerun", "full", "out", quiet=True)
+            spread = names[::max(1, photos // CONCURRENCY_PHOTOS)][:CONCURRENCY_PHOTOS]
+            result["label_profile"] = profile_label_batch(work / "out" / SITE_NAME, spread[::2])
+            result["label_concurrency"] = {str(n): concurrency_probe(work / "out" / SITE_NAME, spread, n)
+                                           for n in (1, 2, 4)}
             for size in batch_sizes:
-                run(f"batch_{size}", sites["full"], work / f"out-{size}", photos, batch_size=size)
+                run(f"batch_{size}", "full", f"out-{size}", batch_size=size)
                 shutil.rmtree(work / f"out-{size}")
         result["runs"] = runs
         result["labels_per_photo"] = round(main["labels"] / max(1, main["labelled_photos"]), 1)
-        result["memory_vs_images"] = {str(small.photos): runs["small"]["peak_tree_rss_mb"],
-                                      str(photos): main["peak_tree_rss_mb"]}
-        result["extrapolated_1300"] = _extrapolate(runs["small"], main, small.photos, photos, 1300)
+        result["memory_vs_images"] = {
+            "label_phase_4_concurrent_batches_mb": {str(small.photos): runs["small_batch_4"]["peak_tree_rss_mb"],
+                                                    str(photos): main["peak_tree_rss_mb"]},
+            "one_batch_mb": {str(small.photos): runs["small"]["peak_tree_rss_mb"]},
+            "rerun_mb (dataset writing, no rendering)": {str(small.photos): runs["small_rerun"]["peak_tree_rss_mb"],
+                                                         str(photos): runs["rerun"]["peak_tree_rss_mb"]},
+        }
+        result["extrapolated_1300"] = _extrapolate(main, runs["small_rerun"], runs["rerun"], small.photos, photos,
+                                                   1300)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return write_result("pipeline", result)
@@ -122,7 +137,7 @@ def _run_env(password: str, prefect_home: Path) -> dict:
 def _inspect(model: Path) -> dict:
     """`bimlabel inspect --json` of the model: what the normal ingestion path makes of it."""
     done = subprocess.run([sys.executable, "-m", "flows.cli", "inspect", str(model), "--json"], capture_output=True,
-                          text=True, check=True)
+                          text=True, check=True, cwd=REPO)
     summary = json.loads(done.stdout)
     return {"inspect_triangles": summary["triangles"], "inspect_elements": summary["elements"],
             "by_category": summary["by_category"]}
@@ -138,7 +153,7 @@ def label_run(site: Path, out: Path, env: dict, photos: int, server, log_path: P
     started_utc = dt.datetime.now(dt.UTC).replace(tzinfo=None)
     start = time.perf_counter()
     with open(log_path, "w") as log:
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
         memory = TreeMemory(process.pid)
         memory.start()
         exit_code = process.wait()
@@ -294,24 +309,33 @@ def _utc(text: str) -> float:
     return dt.datetime.fromisoformat(text).replace(tzinfo=dt.UTC).timestamp()
 
 
-def profile_label_batch(site_out: Path, names: list[str]) -> dict:
-    """`run_label_job` on a few already fetched photos in this process, under cProfile: seconds per
-    core function (cumulative), the one-off per-camera set-up separated from the per-photo work."""
+def _label_job(site_out: Path, names: list[str], overlays: int = 0):
     from bimlabel_core.categories import CategoryConfig
-    from bimlabel_core.label_batch import LabelJob, run_label_job
+    from bimlabel_core.label_batch import LabelJob
 
     cache = site_out / "cache"
     folder = cache / "observations" / OBSERVATION_DATE
-    job = LabelJob(model_folder=str(next((cache / "models").glob("bim-*"))),
-                   states_path=str(folder / "states.parquet"), cameras_path=str(folder / "cameras.parquet"),
-                   image_names=tuple(names), images_dir=str(cache / "images" / OBSERVATION_DATE),
-                   observation_date=OBSERVATION_DATE, site=SITE_NAME, categories=CategoryConfig().categories,
-                   overlay_names=tuple(names[:1]))
+    return LabelJob(model_folder=str(next((cache / "models").glob("bim-*"))),
+                    states_path=str(folder / "states.parquet"), cameras_path=str(folder / "cameras.parquet"),
+                    image_names=tuple(names), images_dir=str(cache / "images" / OBSERVATION_DATE),
+                    observation_date=OBSERVATION_DATE, site=SITE_NAME, categories=CategoryConfig().categories,
+                    overlay_names=tuple(names[:overlays]))
+
+
+def _run_job(site_out: Path, names: list[str], out: Path, overlays: int = 0) -> dict:
+    from bimlabel_core.label_batch import run_label_job
+
+    return run_label_job(_label_job(site_out, names, overlays), out)
+
+
+def profile_label_batch(site_out: Path, names: list[str]) -> dict:
+    """`run_label_job` on a few already fetched photos in this process, under cProfile: seconds per
+    core function (cumulative), the one-off per-camera set-up separated from the per-photo work."""
     out = Path(tempfile.mkdtemp(prefix="bimlabel-bench-profile-"))
     profile = cProfile.Profile()
     try:
         start = time.perf_counter()
-        profile.runcall(run_label_job, job, out / "batch")
+        records = profile.runcall(_run_job, site_out, names, out / "batch", 1)
         total = time.perf_counter() - start
     finally:
         shutil.rmtree(out, ignore_errors=True)
@@ -324,20 +348,66 @@ def profile_label_batch(site_out: Path, names: list[str]) -> dict:
     once, overlay = seconds.pop("camera_rays_setup"), seconds.pop("overlay_jpg")
     per_photo = {k: round(v / len(names), 3) for k, v in seconds.items()}
     steady = (seconds["label_one"] - once - overlay) / len(names)
-    return {"photos": len(names), "total_s": round(total, 2), "once_per_camera_s": round(once, 2),
+    labels = sum(len(r["labels"]) for r in records["images"])
+    return {"photos": len(names), "labels": labels, "total_s": round(total, 2), "once_per_camera_s": round(once, 2),
             "overlay_one_photo_s": round(overlay, 2), "steady_per_photo_s": round(steady, 3),
             "per_photo_s": per_photo}
 
 
-def _extrapolate(small: dict, big: dict, n_small: int, n_big: int, n_target: int) -> dict:
-    """Wall time and memory at n_target photos from the two measured sizes (a straight line)."""
-    slope = (big["wall_s"] - small["wall_s"]) / (n_big - n_small)
-    fixed = small["wall_s"] - slope * n_small
-    wall = fixed + slope * n_target
-    memory_slope = (big["peak_tree_rss_mb"] - small["peak_tree_rss_mb"]) / (n_big - n_small)
-    return {"fixed_s": round(fixed, 1), "per_photo_s": round(slope, 3), "wall_s": round(wall, 1),
-            "images_per_s": round(n_target / wall, 3),
-            "peak_tree_rss_mb": round(big["peak_tree_rss_mb"] + memory_slope * (n_target - n_big), 1)}
+def concurrency_probe(site_out: Path, names: list[str], threads: int) -> dict:
+    """The photos labelled by `threads` concurrent label jobs (as the flow's thread pool runs batches),
+    in a fresh process each time (no renderer cached from before): wall seconds, peak memory, and how
+    often the per-camera ray tables were built (once would do)."""
+    code = (f"import json, sys; from bench.pipeline import _probe; "
+            f"print(json.dumps(_probe({str(site_out)!r}, {names!r}, {threads})))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _probe(site_out: str, names: list[str], threads: int) -> dict:
+    from concurrent.futures import ThreadPoolExecutor
+
+    import bimlabel_core.render.numba_zbuffer as numba_zbuffer
+    from bench.common import peak_rss_mb
+
+    builds = []
+    build = numba_zbuffer._Rays.__init__
+
+    def counted(self, *args):
+        builds.append(1)
+        build(self, *args)
+
+    numba_zbuffer._Rays.__init__ = counted
+    out = Path(tempfile.mkdtemp(prefix="bimlabel-bench-probe-"))
+    try:
+        start = time.perf_counter()
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(lambda k: _run_job(Path(site_out), names[k::threads], out / str(k)), range(threads)))
+        wall = time.perf_counter() - start
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    return {"photos": len(names), "wall_s": round(wall, 2), "peak_rss_mb": round(peak_rss_mb(), 1),
+            "ray_table_builds": len(builds)}
+
+
+def _extrapolate(main: dict, rerun_small: dict, rerun_big: dict, n_small: int, n_big: int, n_target: int) -> dict:
+    """Wall time and peak memory at n_target photos from the measured runs.
+
+    Time: the fresh run's fixed part (CLI start-up and wind-down, model, poses, selection, listing,
+    report) plus its remaining time per photo, times n_target. Memory: the rendering peak does not
+    depend on the photo count (it depends on how many batches run at once, see memory_vs_images);
+    the dataset writer's does, measured by the reruns (which only write the dataset); the sum is an
+    upper bound, as the renderer's caches are still held while the dataset is written."""
+    stages = main["stages"]
+    fixed = stages["cli_startup_s"] + stages["cli_wind_down_s"] + sum(
+        stages[s]["span_s"] for s in ("load-model", "schedule", "poses", "select", "list", "visibility", "report")
+        if s in stages)
+    per_photo = (main["wall_s"] - fixed) / n_big
+    wall = fixed + per_photo * n_target
+    growth = (rerun_big["peak_tree_rss_mb"] - rerun_small["peak_tree_rss_mb"]) / (n_big - n_small)
+    return {"fixed_s": round(fixed, 1), "per_photo_s": round(per_photo, 3), "wall_s": round(wall, 1),
+            "images_per_s": round(n_target / wall, 3), "dataset_memory_mb_per_photo": round(growth, 3),
+            "peak_tree_rss_mb_upper_bound": round(main["peak_tree_rss_mb"] + growth * (n_target - n_big), 1)}
 
 
 if __name__ == "__main__":

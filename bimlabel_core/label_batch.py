@@ -21,7 +21,7 @@ from bimlabel_core.dataset import write_crops, write_instance_png, write_overlay
 from bimlabel_core.image_header import image_size, read_photo
 from bimlabel_core.labels import extract_labels
 from bimlabel_core.poses import read_camera_table
-from bimlabel_core.render.base import DEFAULT_AMODAL_MARGIN, TIE_TOLERANCE_M, Scene, get_renderer
+from bimlabel_core.render.base import DEFAULT_AMODAL_MARGIN, TIE_TOLERANCE_M, Scene, file_priority, get_renderer
 
 UNLABELLED_SEMANTIC = 255
 """Semantic PNG value of pixels showing an element that is there but not labelled (built but not
@@ -49,6 +49,8 @@ class LabelJob:
     min_visib_fract: float = 0.0
     amodal_margin: float = DEFAULT_AMODAL_MARGIN
     tie_tolerance_m: float = TIE_TOLERANCE_M
+    prefer: tuple[str, ...] = ()
+    """IFC files whose elements win depth ties first (render.file_priority)."""
     overlay_names: tuple[str, ...] = ()
     """Photos of this batch that also get an overlay JPEG (the only ones decoded, with crops)."""
     crops: bool = False
@@ -83,15 +85,19 @@ def _model(folder: str):
         return _MODELS[folder]
 
 
-def _renderer(job: LabelJob, model, exists: np.ndarray):
-    """One renderer per (model, element states, backend) in this process: per-observation work
-    (scene, camera ray grids) is done once, not per batch or photo."""
-    key = (job.model_folder, file_digest([job.states_path]), job.backend, job.tie_tolerance_m)
+def _renderer(job: LabelJob, model, exists: np.ndarray, reversed_ties: bool = False):
+    """One renderer per (model, element states, backend, tie rule) in this process: per-observation
+    work (scene, camera ray grids) is done once, not per batch or photo. reversed_ties: the opposite
+    tie order, to find which pixels a tie decided (clash listing)."""
+    key = (job.model_folder, file_digest([job.states_path]), job.backend, job.tie_tolerance_m, job.prefer,
+           reversed_ties)
     with _LOCK:
         if key not in _RENDERERS:
-            if len(_RENDERERS) >= 4:
+            if len(_RENDERERS) >= 6:
                 _RENDERERS.pop(next(iter(_RENDERERS)))
-            scene = Scene.from_model(model, exists, tie_tolerance_m=job.tie_tolerance_m)
+            priority = file_priority(model, job.prefer)
+            scene = Scene.from_model(model, exists, priority=-priority if reversed_ties else priority,
+                                     tie_tolerance_m=job.tie_tolerance_m)
             _RENDERERS[key] = get_renderer(job.backend, scene)
         return _RENDERERS[key]
 
@@ -156,6 +162,16 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
     write_instance_png(rendering.element_index, {e: k + 1 for k, e in enumerate(kept)},
                        tmp / "instances" / f"{stem}.png")
     chosen = [labels[e] for e in kept]
+    ties = []
+    if name in job.overlay_names:  # the sample photos also list the pixels a depth tie decided
+        model = _model(job.model_folder)
+        states = pq.read_table(job.states_path)
+        exists = np.asarray(states.column("exists").to_numpy(zero_copy_only=False), bool)
+        other = _renderer(job, model, exists, reversed_ties=True).render(pose.camera, pose.cam_from_world)
+        differ = rendering.element_index != other.element_index
+        pairs, counts = np.unique(np.stack([rendering.element_index[differ], other.element_index[differ]]),
+                                  axis=1, return_counts=True)
+        ties = [[guid[a], guid[b], int(n)] for (a, b), n in zip(pairs.T, counts, strict=True) if a >= 0 and b >= 0]
     if name in job.overlay_names or job.crops:
         image = read_photo(photo)
         if name in job.overlay_names:
@@ -171,4 +187,5 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
                     "bbox_xywh": list(labels[e].bbox_xywh), "counts": labels[e].counts,
                     "px_count_all": int(full[e])} for e in kept],
         "visible_px": {guid[e]: int(c) for e, c in sorted(rendering.visible_px.items())},
+        "ties": ties,
     }

@@ -24,3 +24,35 @@ def report_markdown(report: dict) -> str:
     if failed:
         lines += ["", "## Failed photos", ""] + [f"- {d} {n}: {r}" for d, n, r in failed]
     return "\n".join(lines) + "\n"
+
+
+def clash_rows(manifests: list[dict], global_ids: list[str], source_files: list[str]) -> list[dict]:
+    """Elements whose surfaces tie along rays (within the tie tolerance: modelled twice, or coincident
+    faces), from the sample photos of each observation: who won, who lost, pixels and photos."""
+    import json
+    from pathlib import Path
+
+    file_of = dict(zip(global_ids, source_files, strict=True))
+    pairs: dict[tuple[str, str, str], list[int]] = {}
+    for manifest in manifests:
+        for folder in manifest["batches"]:
+            records = json.loads((Path(folder) / "records.json").read_text())
+            for record in records["images"]:
+                for winner, loser, pixels in record.get("ties", []):
+                    entry = pairs.setdefault((manifest["date"], winner, loser), [0, 0])
+                    entry[0] += pixels
+                    entry[1] += 1
+    return [{"observation": date, "winner": w, "winner_file": file_of.get(w, ""), "loser": lo,
+             "loser_file": file_of.get(lo, ""), "pixels": px, "photos": n}
+            for (date, w, lo), (px, n) in sorted(pairs.items(), key=lambda kv: (kv[0][0], -kv[1][0], kv[0][1:]))]
+
+
+def clashes_markdown(rows: list[dict], limit: int = 50) -> str:
+    if not rows:
+        return "No depth ties between elements in the sample photos.\n"
+    lines = ["| observation | winner | file | loser | file | pixels | photos |", "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['observation']} | {r['winner']} | {r['winner_file']} | {r['loser']} | {r['loser_file']} | "
+              f"{r['pixels']} | {r['photos']} |" for r in rows[:limit]]
+    if len(rows) > limit:
+        lines.append(f"\n{len(rows) - limit} more pairs in clashes.csv")
+    return "\n".join(lines) + "\n"

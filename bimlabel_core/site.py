@@ -137,6 +137,11 @@ class RenderSettings:
     """Renderer backend by name (``bimlabel_core.render.base.BACKENDS``)."""
     batch_size: int = 16
     """Photos rendered per task; larger batches mean fewer, longer tasks."""
+    prefer: tuple[str, ...] = ()
+    """IFC file names whose elements win depth ties first (in this order), then the site's `ifc` order:
+    for elements modelled twice in federated models (e.g. window frames in two trades' files)."""
+    tie_tolerance_m: float = 0.001
+    """Surfaces this close along a ray are a tie, decided by `prefer` / file order, metres."""
 
 
 @dataclass(frozen=True)
@@ -404,10 +409,17 @@ def _split(ctx: _Context, value: Any) -> SplitSettings:
 def _render(ctx: _Context, value: Any) -> RenderSettings:
     from bimlabel_core.render.base import BACKENDS
 
-    ctx.check_keys(value, "render", ("backend", "batch_size"))
+    ctx.check_keys(value, "render", ("backend", "batch_size", "prefer", "tie_tolerance_m"))
+    prefer = value.get("prefer", [])
+    if not isinstance(prefer, list) or not all(isinstance(p, str) for p in prefer):
+        raise ctx.error("render.prefer", f"{prefer!r} is not a list of IFC file names")
+    tie = value.get("tie_tolerance_m", RenderSettings.tie_tolerance_m)
+    if not _is_number(tie) or not 0 <= tie <= 1:
+        raise ctx.error("render.tie_tolerance_m", f"{tie!r} is not a distance in metres between 0 and 1")
     return RenderSettings(
         backend=_choice(ctx, value, "render", "backend", RenderSettings.backend, tuple(BACKENDS)),
         batch_size=_int(ctx, value, "render", "batch_size", RenderSettings.batch_size, minimum=1),
+        prefer=tuple(prefer), tie_tolerance_m=float(tie),
     )
 
 

@@ -25,7 +25,7 @@ from tasks.fetch import fetch_photos, list_photos, local_input
 from tasks.model import load_model_folder
 from tasks.poses import observation_cameras
 from tasks.render import label_batch
-from tasks.report import write_report, write_visibility
+from tasks.report import write_clashes, write_report, write_visibility
 from tasks.select import computed_as_built, select_elements
 from tasks.write import write_site_dataset
 
@@ -78,7 +78,8 @@ def label_observation(site_file: str, site_name: str, date: str, model_folder: s
                        image_names=tuple(batch), images_dir=images_dir, observation_date=date, site=site_name,
                        categories=categories, backend=backend, min_visible_px=site.labels.min_visible_px,
                        min_visib_fract=site.labels.min_visib_fract,
-                       overlay_names=tuple(n for n in batch if n in overlays), crops=site.labels.crops)
+                       overlay_names=tuple(n for n in batch if n in overlays), crops=site.labels.crops,
+                       prefer=site.render.prefer, tie_tolerance_m=site.render.tie_tolerance_m)
         futures.append(label_batch.submit(job, str(cache / "batches"), batch_name, fetched))
     results = [f.result() for f in futures]
     manifest = {
@@ -126,7 +127,8 @@ def label_site(site_file: str, out: str = "out", dates: list[str] | None = None,
                                segmentation_format=site.labels.segmentation_format)
     summary = write_site_dataset(site.name, manifests, settings, str(site_out))
     visibility = write_visibility(model_folder, manifests, str(site_out))
-    report = {"site": site.name, "dataset": summary, "visibility": visibility,
+    clashes = write_clashes(model_folder, manifests, str(site_out))
+    report = {"site": site.name, "dataset": summary, "visibility": visibility, "clashing_pairs": clashes,
               "observations": [{**m, "batches": m["batches_total"]} for m in manifests]}
     get_run_logger().info("site %s: %d observations written", site.name, len(manifests))
     return write_report(report, str(site_out))

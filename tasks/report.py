@@ -38,6 +38,32 @@ def write_visibility(model_folder: str, manifests: list[dict], site_out: str) ->
     return [dict(r.counts, observation=r.observation) for r in reports]
 
 
+@task(cache_policy=NO_CACHE, task_run_name="clashes")
+def write_clashes(model_folder: str, manifests: list[dict], site_out: str) -> int:
+    """report/clashes.{csv,md}: element pairs whose surfaces tie along rays in the sample photos (the
+    tie rule of [render] prefer / tie_tolerance_m decided them); returns the number of pairs."""
+    import csv
+    import io
+
+    from bimlabel_core.cache import read_cached_model
+    from bimlabel_core.run_report import clash_rows, clashes_markdown
+
+    model = read_cached_model(Path(model_folder))
+    rows = clash_rows(manifests, model.column("global_id"), model.column("source_file"))
+    folder = Path(site_out) / "report"
+    folder.mkdir(parents=True, exist_ok=True)
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, ["observation", "winner", "winner_file", "loser", "loser_file", "pixels",
+                                     "photos"], lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    for name, text in (("clashes.csv", buffer.getvalue()), ("clashes.md", clashes_markdown(rows))):
+        tmp = folder / f".{name}.tmp"
+        tmp.write_text(text)
+        tmp.replace(folder / name)
+    return len(rows)
+
+
 @task(cache_policy=NO_CACHE, task_run_name="report")
 def write_report(report: dict, site_out: str) -> dict:
     folder = Path(site_out) / "report"

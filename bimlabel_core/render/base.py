@@ -110,6 +110,19 @@ class Renderer(Protocol):
         ...
 
 
+def file_priority(model, prefer: tuple[str, ...] = ()) -> npt.NDArray[np.int32]:
+    """Tie rank per element: files named in `prefer` first (in that order), then the model's files in
+    their order; within a file, the element index."""
+    unknown = [name for name in prefer if name not in model.source_files]
+    if unknown:
+        raise ValueError(f"render.prefer names {unknown}, which are not among the IFC files "
+                         f"{list(model.source_files)}")
+    order = list(prefer) + [f for f in model.source_files if f not in prefer]
+    rank = {name: i for i, name in enumerate(order)}
+    files = np.array([rank[f] for f in model.column("source_file")], np.int64)
+    return (files * model.num_elements + np.arange(model.num_elements)).astype(np.int32)
+
+
 def get_renderer(name: str, scene: Scene) -> Renderer:
     """The backend called `name`, prepared for `scene`; its module is imported only now."""
     if name not in BACKENDS:

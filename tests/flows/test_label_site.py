@@ -222,3 +222,23 @@ def test_smbd_killed_during_the_download_then_restarted_finishes_like_a_clean_ru
     killer.join()
     assert result.returncode == 0, result.stdout + result.stderr[-3000:]
     assert tree_digest(out / "demo_truth" / "dataset") == tree_digest(clean_run[0] / "demo_truth" / "dataset")
+
+
+def test_an_element_modelled_twice_is_listed_as_a_clash_and_the_preferred_file_wins(truth_site, tmp_path):
+    from bimlabel_core.synth.ifc_builder import ModelBuilder
+
+    site_dir = tmp_path / "site"
+    shutil.copytree(truth_site.parent, site_dir)
+    builder = ModelBuilder.new()
+    builder.box("IfcWall", "W0-west (second trade's copy)", (-0.12, 0.2, 0.0), (0.24, 9.6, 2.75))
+    builder.write(site_dir / "model" / "dup.ifc")
+    site = site_dir / "truth.toml"
+    text = site.read_text().replace('ifc = ["model/frame.ifc"]', 'ifc = ["model/frame.ifc", "model/dup.ifc"]')
+    site.write_text(text + '\n[render]\nprefer = ["dup.ifc"]\n')
+    result = bimlabel("label", site, "--out", tmp_path / "out", "--quiet", "--date", "2026-04-15")
+    assert result.returncode == 0, result.stderr
+    rows = (tmp_path / "out" / "demo_truth" / "report" / "clashes.csv").read_text().splitlines()
+    assert len(rows) >= 2
+    header = rows[0].split(",")
+    first = dict(zip(header, rows[1].split(","), strict=True))
+    assert first["winner_file"] == "dup.ifc" and first["loser_file"] == "frame.ifc" and int(first["pixels"]) > 100
