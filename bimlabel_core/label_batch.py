@@ -74,6 +74,9 @@ class LabelJob:
 
 
 _LOCK = threading.Lock()
+_RENDER_SLOT = threading.Lock()
+"""One photo renders at a time per process: the kernels already use every core, and full-size buffers
+of several photos at once would multiply peak memory; downloads and writes overlap it on other threads."""
 _MODELS: dict[str, object] = {}
 _RENDERERS: dict[tuple, object] = {}
 
@@ -148,11 +151,12 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
     if (width, height) != (pose.camera.width, pose.camera.height):
         raise ValueError(f"{photo}: the photo is {width} x {height} px but its camera is "
                          f"{pose.camera.width} x {pose.camera.height} px")
-    rendering = renderer.render(pose.camera, pose.cam_from_world)
-    labels = extract_labels(rendering.element_index)
-    wanted = [e for e in sorted(labels) if labelled[e]]
-    full = renderer.full_silhouette_px(pose.camera, pose.cam_from_world, wanted, job.amodal_margin) \
-        if wanted else {}
+    with _RENDER_SLOT:
+        rendering = renderer.render(pose.camera, pose.cam_from_world)
+        labels = extract_labels(rendering.element_index)
+        wanted = [e for e in sorted(labels) if labelled[e]]
+        full = renderer.full_silhouette_px(pose.camera, pose.cam_from_world, wanted, job.amodal_margin) \
+            if wanted else {}
     kept = sorted((e for e in wanted if label_filter.keeps(labels[e], full[e])), key=lambda e: guid[e])
     stem = _stem(name)
     table = semantic_table.copy()

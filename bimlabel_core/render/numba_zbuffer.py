@@ -66,7 +66,7 @@ class _Rays:
                 self.corners = cam_from_img(camera, pts).reshape(len(rows), len(cols), 2)
         # row boxes only where they are used: the main pass of a distorted camera (not the canvas)
         with_rows = self.mode == 1 and not (self.mx or self.my)
-        bounds, self.rows = _tile_bounds(self.mode, self.affine, self.grid, self.corners, self.canvas_h,
+        bounds, self.rows, self.valid = _tile_bounds(self.mode, self.affine, self.grid, self.corners, self.canvas_h,
                                          self.canvas_w, self.mx, self.my, self.height, self.width, self.tiles_h,
                                          self.tiles_w, with_rows)
         self.nodes, self.level_info = _pyramid(bounds)
@@ -154,7 +154,7 @@ class NumbaRenderer:
         ranges = _tile_ranges(bbox, rays.nodes, rays.level_info)
         counts = _silhouette_kernel(tri, bbox, ranges, spans, rays.mode, rays.affine, rays.grid, rays.corners,
                                     rays.mx, rays.my, rays.height, rays.width, rays.canvas_h, rays.canvas_w,
-                                    rays.nodes, min(self.bands, rays.tiles_h), NEAR_M)
+                                    rays.nodes, rays.valid, min(self.bands, rays.tiles_h), NEAR_M)
         out = {int(e): 0 for e in elements}
         out.update({e: int(c) for e, c in zip(wanted, counts, strict=True)})
         return out
@@ -192,8 +192,10 @@ def _tile_bounds(mode, affine, grid, corners, canvas_h, canvas_w, mx, my, height
                  with_rows):
     """Ray boxes (xmin, xmax, ymin, ymax) of every tile, and of every tile's row of pixels (rows), so a
     face can skip the rows of a tile its box or edges miss (float32: only compared, never interpolated;
-    widened by one float32 step so the boxes stay conservative)."""
+    widened by one float32 step so the boxes stay conservative); and per tile the 64-bit mask of its
+    pixels that have a ray (valid), for tiles a face covers whole."""
     bounds = np.empty((tiles_h, tiles_w, 4))
+    valid = np.zeros((tiles_h, tiles_w), np.uint64)
     rows = np.empty((tiles_h * TILE if with_rows else 1, tiles_w if with_rows else 1, 4), np.float32)
     for ti in numba.prange(tiles_h):
         for tj in range(tiles_w):
@@ -205,6 +207,8 @@ def _tile_bounds(mode, affine, grid, corners, canvas_h, canvas_w, mx, my, height
                         x, y = _ray(mode, affine, grid, corners, r, c, mx, my, height, width)
                         if np.isfinite(x) and np.isfinite(y):
                             rx0, rx1, ry0, ry1 = min(rx0, x), max(rx1, x), min(ry0, y), max(ry1, y)
+                            bit = (r - ti * TILE) * TILE + c - tj * TILE
+                            valid[ti, tj] |= np.uint64(1) << np.uint64(bit)
                 x0, x1, y0, y1 = min(x0, rx0), max(x1, rx1), min(y0, ry0), max(y1, ry1)
                 if not with_rows:
                     continue
@@ -213,7 +217,7 @@ def _tile_bounds(mode, affine, grid, corners, canvas_h, canvas_w, mx, my, height
                 rows[r, tj, 2] = np.nextafter(np.float32(ry0), np.float32(-np.inf))
                 rows[r, tj, 3] = np.nextafter(np.float32(ry1), np.float32(np.inf))
             bounds[ti, tj, 0], bounds[ti, tj, 1], bounds[ti, tj, 2], bounds[ti, tj, 3] = x0, x1, y0, y1
-    return bounds, rows
+    return bounds, rows, valid
 
 
 @numba.njit(cache=True, parallel=True)
@@ -313,6 +317,19 @@ def _box_may_hit(x0, x1, y0, y1, t, bx0, bx1, by0, by1):
     for k in range(3):
         a, b, c = t[3 * k], t[3 * k + 1], t[3 * k + 2]
         if a * (x1 if a > 0 else x0) + b * (y1 if b > 0 else y0) + c < 0.0:
+            return False
+    return True
+
+
+@numba.njit(cache=True, inline="always")
+def _box_inside(nodes, n, t):
+    """True when tile n's whole ray box lies inside all three edge planes of the face."""
+    x0, x1, y0, y1 = nodes[n, 0], nodes[n, 1], nodes[n, 2], nodes[n, 3]
+    if x0 > x1:
+        return False
+    for k in range(3):
+        a, b, c = t[3 * k], t[3 * k + 1], t[3 * k + 2]
+        if a * (x0 if a > 0 else x1) + b * (y0 if b > 0 else y1) + c < 0.0:
             return False
     return True
 
@@ -426,7 +443,7 @@ def _popcount(x):
 
 @numba.njit(cache=True, parallel=True)
 def _silhouette_kernel(tri, bbox, ranges, spans, mode, affine, grid, corners, mx, my, height, width,
-                       canvas_h, canvas_w, nodes, bands, near):
+                       canvas_h, canvas_w, nodes, valid, bands, near):
     """Pixels of each element's union of faces (no occlusion) on the canvas: one 64-bit mask per tile,
     stamped with the element being counted, so no per-element image is ever allocated."""
     tiles_h, tiles_w = -(-canvas_h // TILE), -(-canvas_w // TILE)
@@ -445,13 +462,16 @@ def _silhouette_kernel(tri, bbox, ranges, spans, mode, affine, grid, corners, mx
                 if r0 >= r1:
                     continue
                 t = tri[f]
+                in_front = t[10] > near  # all three corners in front: every hit is beyond `near`
                 bx0, bx1, by0, by1 = bbox[f, 0], bbox[f, 1], bbox[f, 2], bbox[f, 3]
                 for ti in range(r0, r1):
                     for tj in range(ranges[f, 2], ranges[f, 3]):
                         if not _tile_may_hit(nodes, ti * tiles_w + tj, t, bx0, bx1, by0, by1):
                             continue
                         mask = np.uint64(0)
-                        for r in range(ti * TILE, min((ti + 1) * TILE, canvas_h)):
+                        if in_front and _box_inside(nodes, ti * tiles_w + tj, t):
+                            mask = valid[ti, tj]  # every ray of the tile is inside the face's cone
+                        for r in range(ti * TILE, min((ti + 1) * TILE, canvas_h) if mask == 0 else 0):
                             for c in range(tj * TILE, min((tj + 1) * TILE, canvas_w)):
                                 x, y = _ray(mode, affine, grid, corners, r, c, mx, my, height, width)
                                 w0 = t[0] * x + t[1] * y + t[2]
