@@ -18,6 +18,7 @@ import os
 import pstats
 import re
 import shutil
+import signal
 import sqlite3
 import subprocess
 import sys
@@ -104,6 +105,7 @@ def bench_pipeline(quick: bool = False, batch_sizes: tuple[int, ...] | None = No
             main = run("fresh", "full", "out")
             run("rerun", "full", "out", quiet=True)
             spread = names[::max(1, photos // CONCURRENCY_PHOTOS)][:CONCURRENCY_PHOTOS]
+            result["code_at_profile"] = code_version()
             result["label_profile"] = profile_label_batch(work / "out" / SITE_NAME, spread[::2])
             result["label_concurrency"] = {str(n): concurrency_probe(work / "out" / SITE_NAME, spread, n)
                                            for n in (1, 2, 4)}
@@ -111,6 +113,8 @@ def bench_pipeline(quick: bool = False, batch_sizes: tuple[int, ...] | None = No
                 run(f"batch_{size}", "full", f"out-{size}", batch_size=size)
                 shutil.rmtree(work / f"out-{size}")
         result["runs"] = runs
+        versions = sorted({r["code"] for r in runs.values()})
+        result["code"] = {"versions": versions, "changed_during_benchmark": len(versions) > 1}
         result["labels_per_photo"] = round(main["labels"] / max(1, main["labelled_photos"]), 1)
         result["memory_vs_images"] = {
             "label_phase_4_concurrent_batches_mb": {str(small.photos): runs["small_batch_4"]["peak_tree_rss_mb"],
@@ -149,15 +153,24 @@ def label_run(site: Path, out: Path, env: dict, photos: int, server, log_path: P
     command = [sys.executable, "-m", "flows.cli", "label", str(site), "--out", str(out)]
     command += ["--quiet"] if quiet else []
     command += ["--batch-size", str(batch_size)] if batch_size else []
+    code = code_version()
     before_cpu, smbd_before, load_before = _children_cpu_s(), samba_server_cpu_s(server), os.getloadavg()[0]
     started_utc = dt.datetime.now(dt.UTC).replace(tzinfo=None)
     start = time.perf_counter()
     with open(log_path, "w") as log:
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
+        # its own session, so an interrupted benchmark can end it with its Prefect server child
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO,
+                                   start_new_session=True)
         memory = TreeMemory(process.pid)
         memory.start()
-        exit_code = process.wait()
-        memory.stop()
+        try:
+            exit_code = process.wait()
+        except BaseException:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+            raise
+        finally:
+            memory.stop()
     wall = time.perf_counter() - start
     cpu = _children_cpu_s() - before_cpu
     text = log_path.read_text(errors="replace")
@@ -166,7 +179,7 @@ def label_run(site: Path, out: Path, env: dict, photos: int, server, log_path: P
     labelled = sum(o["labelled_photos"] for o in report["observations"])
     fetched = [int(b) for b in re.findall(r"fetched \d+ photos \((\d+) bytes\)", text)]
     result = {
-        "exit_code": exit_code, "wall_s": round(wall, 2), "photos": photos, "labelled_photos": labelled,
+        "exit_code": exit_code, "code": code, "wall_s": round(wall, 2), "photos": photos, "labelled_photos": labelled,
         "labels": sum(o["labels"] for o in report["observations"]),
         "failed": sum(len(o["failed"]) for o in report["observations"]),
         "cached_batches": sum(o["cached_batches"] for o in report["observations"]),
@@ -182,6 +195,25 @@ def label_run(site: Path, out: Path, env: dict, photos: int, server, log_path: P
     if exit_code not in (0, 1):
         result["log_tail"] = text[-2000:]
     return result
+
+
+def code_version() -> str:
+    """The commit and a hash of the working tree's bimlabel_core, tasks and flows (others edit them while
+    benchmarks run: runs with different hashes measured different code)."""
+    import hashlib
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], capture_output=True, text=True, cwd=REPO).stdout.strip()
+
+    head = git("rev-parse", "--short", "HEAD")
+    digest = hashlib.sha256()
+    for name in sorted(git("ls-files", "--cached", "--others", "--exclude-standard", "bimlabel_core", "tasks",
+                           "flows").splitlines()):
+        path = REPO / name
+        if path.is_file():
+            digest.update(name.encode() + b"\0" + path.read_bytes())
+    dirty = "+dirty" if git("status", "--porcelain", "bimlabel_core", "tasks", "flows") else ""
+    return f"{head}{dirty}:{digest.hexdigest()[:10]}"
 
 
 def _children_cpu_s() -> float:
@@ -410,6 +442,14 @@ def _extrapolate(main: dict, rerun_small: dict, rerun_big: dict, n_small: int, n
             "peak_tree_rss_mb_upper_bound": round(main["peak_tree_rss_mb"] + growth * (n_target - n_big), 1)}
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 if __name__ == "__main__":
+    # SIGTERM, and SIGINT (ignored in a background job), end the benchmark through its finally blocks:
+    # smbd stopped, its user removed, the temporary folders deleted
+    signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGINT, _interrupt)
     quick = "--quick" in sys.argv
     print(json.dumps(json.loads(bench_pipeline(quick=quick).read_text()), indent=1))
