@@ -32,6 +32,17 @@ from tasks.write import write_site_dataset
 OVERLAYS_PER_OBSERVATION = 8
 
 
+def _progress(futures: list, label: str):
+    """A progress bar over the batches on a terminal (the CLI sets BIMLABEL_PROGRESS), else the futures."""
+    import os
+
+    if os.environ.get("BIMLABEL_PROGRESS") != "1":
+        return futures
+    from tqdm import tqdm
+
+    return tqdm(futures, desc=label, unit="batch", leave=False)
+
+
 @task(cache_policy=NO_CACHE, task_run_name="schedule")
 def site_schedule(schedule_path: str | None, ifc_paths: list[str], cache_dir: str) -> str | None:
     """The site's schedule as Parquet in the cache (None: no schedule, everything is due)."""
@@ -81,7 +92,7 @@ def label_observation(site_file: str, site_name: str, date: str, model_folder: s
                        overlay_names=tuple(n for n in batch if n in overlays), crops=site.labels.crops,
                        prefer=site.render.prefer, tie_tolerance_m=site.render.tie_tolerance_m)
         futures.append(label_batch.submit(job, str(cache / "batches"), batch_name, fetched))
-    results = [f.result() for f in futures]
+    results = [f.result() for f in _progress(futures, f"{site_name} {date}")]
     manifest = {
         "date": date, "images_dir": images_dir, "batches": [r["folder"] for r in results],
         "photos": len(posed), "labelled_photos": sum(r["images"] for r in results),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 
@@ -13,6 +14,8 @@ def configure_prefect(quiet: bool = False) -> None:
         "PREFECT_LOGGING_LEVEL": "WARNING" if quiet else "INFO",
         "PREFECT_SERVER_LOGGING_LEVEL": "WARNING",
     }
+    if not quiet and sys.stderr.isatty():
+        defaults["BIMLABEL_PROGRESS"] = "1"
     for key, value in defaults.items():
         os.environ.setdefault(key, value)
     if "PREFECT_API_URL" not in os.environ:
