@@ -448,7 +448,10 @@ def _interrupt(signum, frame):
 
 if __name__ == "__main__":
     # SIGTERM, and SIGINT (ignored in a background job), end the benchmark through its finally blocks:
-    # smbd stopped, its user removed, the temporary folders deleted
+    # smbd stopped, its user removed, the temporary folders deleted. pycolmap first: importing it
+    # installs glog's handlers, which would replace these.
+    import pycolmap  # noqa: F401
+
     signal.signal(signal.SIGTERM, _interrupt)
     signal.signal(signal.SIGINT, _interrupt)
     quick = "--quick" in sys.argv

@@ -97,6 +97,10 @@ def _print_report(report: dict, site_out: Path) -> int:
     photos = sum(obs["labelled_photos"] for obs in report["observations"])
     labels = sum(obs["labels"] for obs in report["observations"])
     print(f"{report['site']}: {photos} photos labelled, {labels} labels, {len(failed)} failed -> {site_out}")
+    for obs in report["observations"]:
+        if obs.get("unscheduled_elements"):
+            print(f"  {obs['date']}: {obs['unscheduled_elements']} elements are not in the schedule "
+                  "(they occlude, they are not labelled)")
     for date, name, reason in failed:
         print(f"  failed {date} {name}: {reason}")
     return EXIT_PARTIAL if failed else EXIT_OK
