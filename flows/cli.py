@@ -23,7 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
     label.add_argument("--date", action="append", default=[], metavar="YYYY-MM-DD",
                        help="only this observation date (repeatable)")
     label.add_argument("--backend", default=None,
-                       help="renderer: numba (default), reference, opengl; overrides the site file's [render]")
+                       help="renderer: numba (default) or reference; overrides the site file's [render]")
     label.add_argument("--seed", type=int, default=None, help="seed of the split (default: the site file's, 0)")
     label.add_argument("--batch-size", type=int, default=None, help="photos per render task (default 16)")
     label.add_argument("--quiet", action="store_true", help="only warnings and the final summary")

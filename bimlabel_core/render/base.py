@@ -29,7 +29,6 @@ DEFAULT_AMODAL_MARGIN = 1.0
 BACKENDS = {
     "numba": "bimlabel_core.render.numba_zbuffer:NumbaRenderer",
     "reference": "bimlabel_core.render.reference:ReferenceRenderer",
-    "opengl": "bimlabel_core.render.opengl:OpenGLRenderer",
 }
 
 
