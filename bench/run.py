@@ -20,6 +20,12 @@ def main() -> int:
     except ImportError:
         pass
     try:
+        from bench import accuracy
+
+        benches["accuracy"] = accuracy.bench_accuracy
+    except ImportError:
+        pass
+    try:
         from bench import startup
 
         benches["startup"] = startup.bench_startup
