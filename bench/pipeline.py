@@ -5,7 +5,8 @@ one OPENCV camera, everything due. Measured per run of the CLI (a subprocess): w
 bytes fetched, CPU time and peak memory of its process tree, and Prefect's task timings read from the
 run's own API database (a private PREFECT_HOME). Runs: a small site (a tenth of the photos: memory
 against image count, and a warm-up), the full site, reruns with nothing changed, other batch sizes.
-Then, on the fetched photos: a profile of a few photos per core function, and the same photos labelled
+A run that fails is recorded (failed_attempts, with its log's error lines) and repeated in a clean
+folder. Then, on the fetched photos: a profile of a few photos per core function, and the same photos labelled
 by 1, 2 and 4 concurrent jobs (the flow runs batches on a 4-thread pool).
 """
 
@@ -92,17 +93,29 @@ def bench_pipeline(quick: bool = False, batch_sizes: tuple[int, ...] | None = No
             env = _run_env(server.password, work / "prefect-home")
             runs: dict = {}
 
-            def run(key: str, site: str, out: str, **options) -> dict:
+            def run(key: str, site: str, out: str, attempts: int = 1, **options) -> dict:
+                """A fresh run that fails (a photo or the whole flow) is recorded under failed_attempts
+                and repeated in a clean output folder, up to `attempts` times."""
                 count = small.photos if site == "small" else photos
-                print(f"pipeline: {key} ({count} photos)", flush=True)
-                runs[key] = label_run(sites[site], work / out, env, count, server, work / f"{key}.log", **options)
-                print(f"pipeline: {key}: {runs[key]['wall_s']:.1f} s, exit {runs[key]['exit_code']}", flush=True)
-                return runs[key]
+                for attempt in range(1, attempts + 1):
+                    print(f"pipeline: {key} ({count} photos, attempt {attempt})", flush=True)
+                    measured = label_run(sites[site], work / out, env, count, server, work / f"{key}.log", **options)
+                    print(f"pipeline: {key}: {measured['wall_s']:.1f} s, exit {measured['exit_code']}, "
+                          f"{measured['failed']} failed", flush=True)
+                    if measured["exit_code"] == 0 and not measured["failed"]:
+                        break
+                    failed_attempts.append({"run": key, "attempt": attempt, **{
+                        k: measured.get(k) for k in ("exit_code", "failed", "labelled_photos", "wall_s", "errors")}})
+                    if attempt < attempts:
+                        shutil.rmtree(work / out, ignore_errors=True)
+                runs[key] = measured
+                return measured
 
-            run("small", "small", "out-small")  # also warms the numba and page caches
+            failed_attempts: list[dict] = []
+            run("small", "small", "out-small", attempts=3)  # also warms the numba and page caches
             run("small_rerun", "small", "out-small", quiet=True)
-            run("small_batch_4", "small", "out-small-4", batch_size=4)  # 4 batches: the concurrency of "fresh"
-            main = run("fresh", "full", "out")
+            run("small_batch_4", "small", "out-small-4", attempts=3, batch_size=4)  # the concurrency of "fresh"
+            main = run("fresh", "full", "out", attempts=3)
             run("rerun", "full", "out", quiet=True)
             spread = names[::max(1, photos // CONCURRENCY_PHOTOS)][:CONCURRENCY_PHOTOS]
             result["code_at_profile"] = code_version()
@@ -110,9 +123,10 @@ def bench_pipeline(quick: bool = False, batch_sizes: tuple[int, ...] | None = No
             result["label_concurrency"] = {str(n): concurrency_probe(work / "out" / SITE_NAME, spread, n)
                                            for n in (1, 2, 4)}
             for size in batch_sizes:
-                run(f"batch_{size}", "full", f"out-{size}", batch_size=size)
+                run(f"batch_{size}", "full", f"out-{size}", attempts=3, batch_size=size)
                 shutil.rmtree(work / f"out-{size}")
         result["runs"] = runs
+        result["failed_attempts"] = failed_attempts
         versions = sorted({r["code"] for r in runs.values()})
         result["code"] = {"versions": versions, "changed_during_benchmark": len(versions) > 1}
         result["labels_per_photo"] = round(main["labels"] / max(1, main["labelled_photos"]), 1)
@@ -192,8 +206,7 @@ def label_run(site: Path, out: Path, env: dict, photos: int, server, log_path: P
         **memory.figures(),
         "stages": prefect_stages(Path(env["PREFECT_HOME"]) / "prefect.db", started_utc, wall),
     }
-    if exit_code not in (0, 1):
-        result["log_tail"] = text[-2000:]
+    result["errors"] = _error_lines(text)
     return result
 
 
@@ -214,6 +227,14 @@ def code_version() -> str:
             digest.update(name.encode() + b"\0" + path.read_bytes())
     dirty = "+dirty" if git("status", "--porcelain", "bimlabel_core", "tasks", "flows") else ""
     return f"{head}{dirty}:{digest.hexdigest()[:10]}"
+
+
+def _error_lines(text: str, limit: int = 12) -> list[str]:
+    """Warnings, errors and the last exception of a CLI log, first `limit`, 300 characters each."""
+    lines = text.splitlines()
+    found = [line for line in lines if re.search(r"\| (WARNING|ERROR|CRITICAL) +\||^ +failed |^Traceback", line)]
+    found += [line for line in lines if re.match(r"^[\w.]+(Error|Exception|Run): ", line)][-1:]
+    return [line[:300] for line in found[:limit]]
 
 
 def _children_cpu_s() -> float:

@@ -25,8 +25,9 @@ from bimlabel_core.camera_models import Camera
 from bimlabel_core.synth.trajectory import look_at
 
 OBSERVATION_DATE = "2026-06-15"
-SMB_USERNAME = "bimlabel-smbbench"
-"""Not the tests' user, so a test session running beside the benchmark keeps its own."""
+SMB_USER_PREFIX = "bimlabel-bench-"
+"""Each benchmark adds (and removes) its own user, so neither a test session nor another benchmark running
+beside it loses its user when one of them ends."""
 SMB_FIRST_PORT = 14550
 """Above the tests' ports (14450..), so the two never race for one."""
 
@@ -226,7 +227,7 @@ def samba_server_cpu_s(server) -> float:
 
 @contextmanager
 def samba_share() -> Iterator:
-    """A real smbd on 127.0.0.1 (tests/smb_server.py's SambaServer and config) with its own user and port.
+    """A real smbd on 127.0.0.1 (tests/smb_server.py's SambaServer and config), its own user and port.
 
     RuntimeError when smbd cannot run here (it needs root, smbd and smbpasswd)."""
     from tests import smb_server as smb
@@ -238,15 +239,16 @@ def samba_share() -> Iterator:
     base.chmod(0o755)  # smbd reads the share as the benchmark user
     for folder in ("private", "lock", "state", "cache", "pid", "ncalrpc", "binddns", "log", smb.SHARE):
         (base / folder).mkdir(mode=0o700 if folder in ("private", "binddns") else 0o755)
+    username = SMB_USER_PREFIX + secrets.token_hex(4)
     server = smb.SambaServer(smbd, base, smb._free_port(SMB_FIRST_PORT), password="Pw-" + secrets.token_urlsafe(12),
-                             username=SMB_USERNAME)
+                             username=username)
     if server.host != "127.0.0.1":
         raise RuntimeError(f"refusing to serve on {server.host}: loopback only")
     server.conf.write_text(smb.SMB_CONF.format(host=server.host, port=server.port, base=base, share=smb.SHARE,
-                                               root=server.root, username=SMB_USERNAME))
-    added = smb._add_user(SMB_USERNAME)
+                                               root=server.root, username=username))
+    added = smb._add_user(username)
     try:
-        result = subprocess.run([smbpasswd, "-c", str(server.conf), "-a", "-s", SMB_USERNAME],
+        result = subprocess.run([smbpasswd, "-c", str(server.conf), "-a", "-s", username],
                                 input=f"{server.password}\n{server.password}\n", capture_output=True, text=True)
         if result.returncode != 0:
             raise RuntimeError(f"smbpasswd failed: {result.stderr.strip() or result.stdout.strip()}")
@@ -255,5 +257,5 @@ def samba_share() -> Iterator:
     finally:
         server.kill()
         if added:
-            smb._remove_user(SMB_USERNAME)
+            smb._remove_user(username)
         shutil.rmtree(base, ignore_errors=True)
