@@ -114,8 +114,10 @@ def bench_pipeline(quick: bool = False, batch_sizes: tuple[int, ...] | None = No
             failed_attempts: list[dict] = []
             run("small", "small", "out-small", attempts=3)  # also warms the numba and page caches
             run("small_rerun", "small", "out-small", quiet=True)
-            run("small_batch_4", "small", "out-small-4", attempts=3, batch_size=4)  # the concurrency of "fresh"
-            main = run("fresh", "full", "out", attempts=3)
+            if quick:  # 13 photos are one batch: run them as 4, the concurrency of the 130-photo run
+                run("small_batch_4", "small", "out-small-4", attempts=3, batch_size=4)
+            shutil.rmtree(work / "out-small", ignore_errors=True)
+            main = run("fresh", "full", "out", attempts=3 if quick else 1)
             run("rerun", "full", "out", quiet=True)
             spread = names[::max(1, photos // CONCURRENCY_PHOTOS)][:CONCURRENCY_PHOTOS]
             result["code_at_profile"] = code_version()
@@ -130,13 +132,15 @@ def bench_pipeline(quick: bool = False, batch_sizes: tuple[int, ...] | None = No
         versions = sorted({r["code"] for r in runs.values()})
         result["code"] = {"versions": versions, "changed_during_benchmark": len(versions) > 1}
         result["labels_per_photo"] = round(main["labels"] / max(1, main["labelled_photos"]), 1)
+        equal = runs["small_batch_4"] if quick else runs["small"]
         result["memory_vs_images"] = {
-            "label_phase_4_concurrent_batches_mb": {str(small.photos): runs["small_batch_4"]["peak_tree_rss_mb"],
+            "label_phase_4_concurrent_batches_mb": {str(small.photos): equal["peak_tree_rss_mb"],
                                                     str(photos): main["peak_tree_rss_mb"]},
-            "one_batch_mb": {str(small.photos): runs["small"]["peak_tree_rss_mb"]},
             "rerun_mb (dataset writing, no rendering)": {str(small.photos): runs["small_rerun"]["peak_tree_rss_mb"],
                                                          str(photos): runs["rerun"]["peak_tree_rss_mb"]},
         }
+        if quick:
+            result["memory_vs_images"]["one_batch_mb"] = {str(small.photos): runs["small"]["peak_tree_rss_mb"]}
         result["extrapolated_1300"] = _extrapolate(main, runs["small_rerun"], runs["rerun"], small.photos, photos,
                                                    1300)
     finally:
@@ -396,7 +400,7 @@ def profile_label_batch(site_out: Path, names: list[str]) -> dict:
     seconds = {key: 0.0 for key in PROFILED}
     for (_, _, function), (_, _, _, cumulative, _) in stats.items():
         for key, wanted in PROFILED.items():
-            if function == wanted or function.endswith((f" {wanted}>", f".{wanted}>")):
+            if function in (wanted, f"<{wanted}>") or function.endswith((f" {wanted}>", f".{wanted}>")):
                 seconds[key] += cumulative
     once, overlay = seconds.pop("camera_rays_setup"), seconds.pop("overlay_jpg")
     per_photo = {k: round(v / len(names), 3) for k, v in seconds.items()}
