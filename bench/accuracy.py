@@ -26,7 +26,7 @@ def bench_accuracy(quick: bool = False) -> Path:
     from bimlabel_core.camera_models import Camera
     from bimlabel_core.dataset_writer import read_dataset
     from bimlabel_core.ifc_model import IngestSettings
-    from bimlabel_core.synth.demo_site import _observation, _write_gcp, _write_model
+    from bimlabel_core.synth.demo_site import _observation, _write_gcp, write_reconstruction
     from bimlabel_core.synth.photos import PhotoRenderer
     from bimlabel_core.synth.sfm import run_sfm
     from bimlabel_core.synth.trajectory import camera_centre, orbit
@@ -54,7 +54,7 @@ def bench_accuracy(quick: bool = False) -> Path:
     for name, pose in zip(names, poses, strict=True):
         photos.write(camera, pose, WORK / "photos" / date / name)
     t_photos = time.perf_counter() - start
-    truth = _write_model(pycolmap, camera, names, poses, WORK / "truth" / date)
+    truth = write_reconstruction(WORK / "truth" / date, camera, names, poses)
     start = time.perf_counter()
     sparse = run_sfm(WORK / "photos" / date, WORK / "sfm" / date, camera)
     t_sfm = time.perf_counter() - start

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from bimlabel_core.camera_models import Camera
+from bimlabel_core.synth.demo_site import write_reconstruction  # noqa: F401  (used by pipeline.py)
 from bimlabel_core.synth.trajectory import look_at
 
 OBSERVATION_DATE = "2026-06-15"
@@ -147,22 +148,6 @@ def facade_orbit(bbox_m: np.ndarray, spec: SiteSpec) -> list[np.ndarray]:
         target = [*facade, min(z1, 0.5 * height + 2.0)]
         poses.append(look_at(eye, target))
     return poses
-
-
-def write_reconstruction(folder: Path, camera: Camera, names: list[str], poses: list[np.ndarray]) -> Path:
-    """A COLMAP text model: one camera, one image per name with its pose (SfM frame = BIM frame)."""
-    import pycolmap
-
-    reconstruction = pycolmap.Reconstruction()
-    cam = camera.to_pycolmap()
-    cam.camera_id = 1
-    reconstruction.add_camera_with_trivial_rig(cam)
-    for image_id, (name, pose) in enumerate(zip(names, poses, strict=True), start=1):
-        image = pycolmap.Image(name=name, camera_id=1, image_id=image_id)
-        reconstruction.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pose))
-    folder.mkdir(parents=True, exist_ok=True)
-    reconstruction.write_text(str(folder))
-    return folder
 
 
 def write_jpeg(path: Path, spec: SiteSpec, seed: int = 0) -> int:

@@ -77,7 +77,7 @@ def make_demo_site(folder: str | Path, settings: DemoSettings = DemoSettings(), 
         names = [f"{date}_{k:03d}.jpg" for k in range(len(poses))]
         for name, pose in zip(names, poses, strict=True):
             photos.write(camera, pose, folder / "photos" / date / name)
-        truth = _write_model(pycolmap, camera, names, poses, folder / "truth" / date)
+        truth = write_reconstruction(folder / "truth" / date, camera, names, poses)
         truth_observations.append(_observation(date, truth, "\"identity\"", folder))
         if run_sfm:
             from bimlabel_core.synth.sfm import run_sfm as sfm
@@ -99,7 +99,10 @@ def _subset(model, keep: np.ndarray):
                     model.source_files)
 
 
-def _write_model(pycolmap, camera: Camera, names: list[str], poses: list[np.ndarray], out: Path) -> Path:
+def write_reconstruction(folder: Path, camera: Camera, names: list[str], poses: list[np.ndarray]) -> Path:
+    """A COLMAP text model: one camera, one image per name with its pose (SfM frame = BIM frame)."""
+    import pycolmap
+
     reconstruction = pycolmap.Reconstruction()
     cam = camera.to_pycolmap()
     cam.camera_id = 1
@@ -107,9 +110,9 @@ def _write_model(pycolmap, camera: Camera, names: list[str], poses: list[np.ndar
     for image_id, (name, pose) in enumerate(zip(names, poses, strict=True), start=1):
         image = pycolmap.Image(name=name, camera_id=1, image_id=image_id)
         reconstruction.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pose))
-    out.mkdir(parents=True, exist_ok=True)
-    reconstruction.write_text(str(out))
-    return out
+    folder.mkdir(parents=True, exist_ok=True)
+    reconstruction.write_text(str(folder))
+    return folder
 
 
 def _write_gcp(pycolmap, sparse: Path, true_poses: dict, path: Path, noise_m: float, rng) -> Path:
