@@ -3,7 +3,13 @@
 A file is written to ``dest/.<name>.part`` and renamed to ``dest/<name>`` once its size matches the
 listing, so a complete-looking file is a complete file and a rerun skips it. Connection errors are
 retried per file with a fresh filesystem (``skip_instance_cache=True``): a cached fsspec SMB instance
-keeps talking to a dead connection after a server restart. Secrets (storage options named in
+keeps talking to a dead connection after a server restart. smbclient pools one connection per server
+for the whole process, so every batch fetching at once shares it: logins to one server are made one at
+a time (concurrent session set-ups on one connection fail as a refused login), at most
+``MAX_TRANSFERS_PER_SERVER`` files are read from it at once (more exhaust the connection's SMB
+credits), files are opened with shared read access (a retry may reopen a file whose earlier handle the
+server has not closed yet), and a retry never closes the pooled connection under the other readers (a
+dead one is replaced by smbclient itself). Secrets (storage options named in
 ``site.SECRET_OPTIONS``) never appear in a log record or an error message.
 """
 
@@ -30,6 +36,8 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 DEFAULT_BACKOFF_S = (2.0, 5.0, 15.0)
 """Waits before the 1st, 2nd, 3rd... retry, s; the last one repeats."""
 CHUNK_BYTES = 1 << 20
+MAX_TRANSFERS_PER_SERVER = 8
+"""Files read from one server at once by this process, over all concurrent fetches."""
 
 FetchStatus = Literal["fetched", "skipped", "failed"]
 T = TypeVar("T")
@@ -311,7 +319,10 @@ class _Connector:
         self.kwargs = {**storage_options, **self.cls._get_kwargs_from_urls(url)}  # the URL's host wins
         if self.protocol == "smb":
             self.kwargs.setdefault("register_session_retries", 0)  # our retries wait instead
+            self.kwargs.setdefault("share_access", "r")
         self.root = self.cls._strip_protocol(url).rstrip("/") or "/"
+        server = (self.protocol, str(self.kwargs.get("host", "")).lower(), self.kwargs.get("port"))
+        self._login, self._transfers = _server_gates(server)
         self.retries, self.backoff_s = retries, tuple(backoff_s)
         self.stop = threading.Event()
         self._secrets = [str(v) for k, v in self.kwargs.items() if k in SECRET_OPTIONS and v]
@@ -322,24 +333,18 @@ class _Connector:
     def _get(self) -> tuple[Any, int]:
         with self._lock:
             if self._fs is None:
-                self._fs = self.cls(**self.kwargs, skip_instance_cache=True)
+                with self._login:
+                    self._fs = self.cls(**self.kwargs, skip_instance_cache=True)
                 self._generation += 1
             return self._fs, self._generation
 
     def _invalidate(self, generation: int) -> None:
-        """Forget the filesystem of `generation` (once, however many threads saw it fail)."""
+        """Forget the filesystem of `generation` (once, however many threads saw it fail). The pooled
+        SMB connection is left alone: other fetches may be reading on it, and smbclient replaces it
+        on the next login when its transport is closed."""
         with self._lock:
-            if self._fs is None or generation != self._generation:
-                return
-            self._fs = None
-            if self.protocol == "smb":  # smbclient pools connections per host:port; drop the dead one
-                import smbclient
-
-                try:
-                    port = self.kwargs.get("port") or 445
-                    smbclient.delete_session(self.kwargs["host"], port=port, timeout=5)
-                except Exception as exc:  # the connection is dead already; closing it may fail
-                    log.debug("dropping the SMB connection failed: %s", type(exc).__name__)
+            if self._fs is not None and generation == self._generation:
+                self._fs = None
 
     def call(self, action: Callable[[Any], T], what: str = "") -> tuple[T, int]:
         """``action(fs)`` with retries; (its result, attempts) or _Failure(kind, reason, attempts).
@@ -353,7 +358,8 @@ class _Connector:
             try:
                 fs, generation = self._get()
                 connecting = False
-                return action(fs), attempt
+                with self._transfers:
+                    return action(fs), attempt
             except _Stopped:
                 raise
             except Exception as exc:
@@ -393,6 +399,18 @@ class _Connector:
         for secret in self._secrets:
             text = text.replace(secret, "***")
         return text
+
+
+_GATES: dict[tuple, tuple[threading.Lock, threading.BoundedSemaphore]] = {}
+_GATES_LOCK = threading.Lock()
+
+
+def _server_gates(server: tuple) -> tuple[threading.Lock, threading.BoundedSemaphore]:
+    """(login lock, transfer slots) shared by every fetch from one server in this process."""
+    with _GATES_LOCK:
+        if server not in _GATES:
+            _GATES[server] = (threading.Lock(), threading.BoundedSemaphore(MAX_TRANSFERS_PER_SERVER))
+        return _GATES[server]
 
 
 def _check_name(name: str, url: str) -> None:

@@ -4,6 +4,7 @@ import logging
 import socket
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -292,3 +293,41 @@ def test_an_unreachable_server_is_retried_then_a_clear_error(smb_server, tmp_pat
         fetch_files([RemoteFile("a.jpg", 1)], url, tmp_path, smb_server.storage_options(), retries=2,
                     backoff_s=(0.1, 0.2))
     assert 0.3 <= time.monotonic() - started < 5
+
+
+@pytest.mark.parametrize("kill", [False, True], ids=["steady", "server-restarted"])
+def test_concurrent_batches_share_one_smb_connection_without_failures(smb_server, tmp_path, kill):
+    """Several batches fetching at once (the flow's overlapped fetch tasks, 4 download threads each):
+    every file arrives, also when smbd is killed and restarted mid-run; no batch's retry tears down
+    the connection the others are reading on, and no concurrent login is refused."""
+    import smbclient
+
+    smbclient.reset_connection_cache()
+    photos = _photos(smb_server.root / "many", count=48, size=1_500_000)
+    url, options = smb_server.url("many"), smb_server.storage_options()
+    files = list_images(url, options)
+    batches = [files[i::6] for i in range(6)]
+    done = []
+    restart = threading.Timer(0.3, smb_server.start)
+
+    def kill_after_tenth(result: FetchResult, count: int, total: int) -> None:
+        done.append(result)
+        if kill and len(done) == 10:
+            smb_server.kill()
+            restart.start()
+
+    def fetch(batch):
+        return fetch_files(batch, url, tmp_path / "dest", options, retries=4, backoff_s=(0.2, 0.5, 1.0),
+                           on_progress=kill_after_tenth)
+
+    try:
+        with ThreadPoolExecutor(max_workers=len(batches)) as pool:
+            reports = list(pool.map(fetch, batches))
+    finally:
+        if kill:
+            restart.join()
+    assert [r.failed for r in reports] == [()] * len(batches)
+    assert sorted(n for r in reports for n in r.fetched) == sorted(photos)
+    if kill:
+        assert max(r.attempts for r in done) > 1  # the kill did interrupt transfers
+    _assert_same_files(tmp_path / "dest", photos)
