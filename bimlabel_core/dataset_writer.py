@@ -3,6 +3,8 @@
 Everything is first built in a staging folder beside the output (images and PNGs hard-linked from the
 cache) and renamed into OUT/<name>/dataset and OUT/<name>/crops at the end, so no reader ever sees a
 half-written dataset. Ids come from sorted keys, so the same inputs give byte-identical files.
+A rerun whose inputs (settings and the observations' content-addressed batch folders) are those of the
+dataset in place keeps it as it is, without rebuilding.
 """
 
 from __future__ import annotations
@@ -13,11 +15,14 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from bimlabel_core.cache import digest_of
 from bimlabel_core.coco import annotation_record, category_records, image_record, write_coco
 from bimlabel_core.dataset import assign_splits, dataset_summary, place_image, summary_markdown
 from bimlabel_core.labels import ElementLabel
 
 SPLITS = ("train", "val", "test")
+INPUTS_FILE = "dataset-inputs.json"
+"""In OUT/<name>/cache: the digest of the inputs of the dataset in place."""
 
 
 @dataclass(frozen=True)
@@ -36,6 +41,10 @@ def write_dataset(site: str, observations: list[dict], settings: DatasetSettings
 
     Each manifest: {"date": "YYYY-MM-DD", "images_dir": str, "batches": [batch folder, ...]}.
     """
+    inputs = _inputs_digest(site, observations, settings)
+    current = _current_summary(site_out, inputs)
+    if current is not None:
+        return current
     entries = []
     for manifest in sorted(observations, key=lambda m: m["date"]):
         for folder in manifest["batches"]:
@@ -88,10 +97,36 @@ def write_dataset(site: str, observations: list[dict], settings: DatasetSettings
     summary = dataset_summary(documents)
     (dataset / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
     (dataset / "summary.md").write_text(summary_markdown(summary))
+    inputs_file = site_out / "cache" / INPUTS_FILE
+    inputs_file.unlink(missing_ok=True)  # no stale claim while the swap is under way
     for name in ("dataset", "crops"):
         _swap(staging / name, site_out / name)
     shutil.rmtree(staging, ignore_errors=True)
+    inputs_file.parent.mkdir(parents=True, exist_ok=True)
+    tmp = inputs_file.with_name(f".{INPUTS_FILE}.tmp")
+    tmp.write_text(json.dumps({"digest": inputs}) + "\n")
+    os.replace(tmp, inputs_file)
     return summary
+
+
+def _inputs_digest(site: str, observations: list[dict], settings: DatasetSettings) -> str:
+    """Everything the dataset is made of: batch folders are named by the hash of their own inputs."""
+    return digest_of({"site": site, "settings": settings.__dict__,
+                      "observations": sorted([m["date"], m["images_dir"], sorted(Path(b).name for b in m["batches"])]
+                                             for m in observations)})
+
+
+def _current_summary(site_out: Path, inputs: str) -> dict | None:
+    """The summary of the dataset in place when it was written from `inputs` and is complete."""
+    dataset = site_out / "dataset"
+    try:
+        recorded = json.loads((site_out / "cache" / INPUTS_FILE).read_text())["digest"]
+        if recorded != inputs or not all((dataset / "annotations" / f"instances_{s}.json").is_file()
+                                         for s in SPLITS):
+            return None
+        return json.loads((dataset / "summary.json").read_text())
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def _swap(new: Path, final: Path) -> None:

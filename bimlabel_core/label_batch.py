@@ -69,8 +69,27 @@ class LabelJob:
 
     def _camera_rows(self) -> list:
         wanted = set(self.image_names)
-        return [[p.name, p.camera.model, p.camera.width, p.camera.height, p.camera.params.tolist(),
-                 p.cam_from_world.tolist()] for p in read_camera_table(self.cameras_path) if p.name in wanted]
+        return [row for name, row in _camera_rows_by_name(self.cameras_path).items() if name in wanted]
+
+
+_CAMERA_ROWS: dict[tuple, dict[str, list]] = {}
+
+
+def _camera_rows_by_name(cameras_path: str) -> dict[str, list]:
+    """Every photo's camera row of a camera table, read once per process for all the batches of an
+    observation (keyed by the file's identity, so a rewritten table is read again)."""
+    stat = Path(cameras_path).stat()
+    key = (str(cameras_path), stat.st_mtime_ns, stat.st_size, stat.st_ino)
+    with _LOCK:
+        rows = _CAMERA_ROWS.get(key)
+    if rows is None:
+        rows = {p.name: [p.name, p.camera.model, p.camera.width, p.camera.height, p.camera.params.tolist(),
+                         p.cam_from_world.tolist()] for p in read_camera_table(cameras_path)}
+        with _LOCK:
+            if len(_CAMERA_ROWS) >= 8:
+                _CAMERA_ROWS.pop(next(iter(_CAMERA_ROWS)))
+            _CAMERA_ROWS[key] = rows
+    return rows
 
 
 _LOCK = threading.Lock()

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import atexit
 import os
 import sys
 from pathlib import Path
 
 
 def configure_prefect(quiet: bool = False) -> None:
-    """Settings for a local run, set before Prefect is imported (a user's own environment wins)."""
+    """Settings for a local run, set before Prefect is imported (a user's own environment wins), and
+    the API the run reports to: PREFECT_API_URL when set, else the background server when it is up,
+    else a temporary server started now and stopped when the process exits (flows.server). Prefect
+    and the flows are imported while that server starts, so the two start-ups overlap."""
     defaults = {
         "PREFECT_SERVER_ANALYTICS_ENABLED": "false",  # no telemetry calls from a closed network
         "PREFECT_LOGGING_LEVEL": "WARNING" if quiet else "INFO",
@@ -18,12 +22,20 @@ def configure_prefect(quiet: bool = False) -> None:
         defaults["BIMLABEL_PROGRESS"] = "1"
     for key, value in defaults.items():
         os.environ.setdefault(key, value)
-    if "PREFECT_API_URL" not in os.environ:
-        from flows.server import running_server
+    if "PREFECT_API_URL" in os.environ:
+        return
+    from flows import server
 
-        url = running_server()
-        if url:
-            os.environ["PREFECT_API_URL"] = url
+    url = server.running_server()
+    if url:
+        os.environ["PREFECT_API_URL"] = url
+        return
+    temporary = server.TemporaryServer()
+    atexit.register(temporary.stop)  # registered before Prefect's own exit hooks, so it runs after them
+    os.environ["PREFECT_API_URL"] = temporary.api_url  # read by Prefect's settings when it is imported
+    import flows.label_site  # noqa: F401  (Prefect and the flows, imported while the server starts)
+
+    temporary.url()  # waits until it answers
 
 
 def dry_run(site, dates: list[str] | None) -> str:

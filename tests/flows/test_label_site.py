@@ -90,6 +90,21 @@ def test_a_rerun_with_nothing_changed_is_byte_identical(clean_run, truth_site):
     assert all(o["cached_batches"] == o["batches"] for o in report["observations"])
 
 
+def test_a_rerun_keeps_the_dataset_in_place_unless_its_inputs_changed(clean_run, truth_site, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(clean_run[0], out)
+    train = out / "demo_truth" / "dataset" / "annotations" / "instances_train.json"
+    before = train.stat().st_ino
+    assert bimlabel("label", truth_site, "--out", out, "--quiet").returncode == 0
+    assert train.stat().st_ino == before  # not rebuilt
+    reseeded = bimlabel("label", truth_site, "--out", out, "--quiet", "--seed", "7")
+    assert reseeded.returncode == 0, reseeded.stderr
+    assert train.stat().st_ino != before  # another split: rebuilt and swapped in
+    names = {p: {i["file_name"] for i in json.loads(p.read_text())["images"]}
+             for p in train.parent.glob("instances_*.json")}
+    assert sum(len(v) for v in names.values()) == 16 and len(set().union(*names.values())) == 16
+
+
 def test_a_corrupt_photo_fails_alone_with_exit_code_1(truth_site, tmp_path):
     site_dir = tmp_path / "site"
     shutil.copytree(truth_site.parent, site_dir)
