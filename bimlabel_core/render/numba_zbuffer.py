@@ -441,11 +441,57 @@ def _popcount(x):
     return (x * np.uint64(0x0101010101010101)) >> np.uint64(56)
 
 
+@numba.njit(cache=True, inline="always")
+def _ray_inside(t, mode, affine, grid, corners, r, c, mx, my, height, width):
+    """Canvas pixel (r, c)'s ray is inside the cone of a face lying wholly in front of z = near."""
+    x, y = _ray(mode, affine, grid, corners, r, c, mx, my, height, width)
+    w0 = t[0] * x + t[1] * y + t[2]
+    w1 = t[3] * x + t[4] * y + t[5]
+    w2 = t[6] * x + t[7] * y + t[8]
+    return w0 >= 0.0 and w1 >= 0.0 and w2 >= 0.0 and w0 + w1 + w2 > 0.0
+
+
+@numba.njit(cache=True, inline="always")
+def _row_bits(t, mode, affine, grid, corners, r, c0, n, mx, my, height, width):
+    """Bits u (0 <= u < n) of the pixels (r, c0 + u) whose rays are inside a face wholly in front,
+    where the rays are linear along the row (a pinhole camera, or outside the image, where they are
+    interpolated within a tile). The three edge functions are then linear in u: their common interval
+    is solved for, widened by a pixel, and its ends settled by the exact per-pixel test (each edge
+    function is monotone along the row, so what lies between two inside pixels is inside)."""
+    x0, y0 = _ray(mode, affine, grid, corners, r, c0, mx, my, height, width)
+    dx, dy = 0.0, 0.0
+    if n > 1:
+        x1, y1 = _ray(mode, affine, grid, corners, r, c0 + 1, mx, my, height, width)
+        dx, dy = x1 - x0, y1 - y0
+    lo_f, hi_f = 0.0, n - 1.0
+    for k in range(3):
+        a = t[3 * k] * dx + t[3 * k + 1] * dy
+        b = t[3 * k] * x0 + t[3 * k + 1] * y0 + t[3 * k + 2]
+        if a > 0.0:
+            lo_f = max(lo_f, -b / a)
+        elif a < 0.0:
+            hi_f = min(hi_f, -b / a)
+    if not (lo_f <= hi_f + 2.0):
+        return np.uint64(0)
+    lo = np.int64(np.ceil(max(lo_f, -1.0))) - 1
+    hi = np.int64(np.floor(min(hi_f, n + 1.0))) + 1
+    lo, hi = max(lo, 0), min(hi, n - 1)
+    while lo <= hi and not _ray_inside(t, mode, affine, grid, corners, r, c0 + lo, mx, my, height, width):
+        lo += 1
+    while hi >= lo and not _ray_inside(t, mode, affine, grid, corners, r, c0 + hi, mx, my, height, width):
+        hi -= 1
+    if lo > hi:
+        return np.uint64(0)
+    return ((np.uint64(1) << np.uint64(hi - lo + 1)) - np.uint64(1)) << np.uint64(lo)
+
+
 @numba.njit(cache=True, parallel=True)
 def _silhouette_kernel(tri, bbox, ranges, spans, mode, affine, grid, corners, mx, my, height, width,
                        canvas_h, canvas_w, nodes, valid, bands, near):
     """Pixels of each element's union of faces (no occlusion) on the canvas: one 64-bit mask per tile,
-    stamped with the element being counted, so no per-element image is ever allocated."""
+    stamped with the element being counted, so no per-element image is ever allocated. A tile the
+    element already covers whole is skipped; rows whose rays are linear (pinhole, or outside the image)
+    are filled by intervals (_row_bits), the others pixel by pixel."""
     tiles_h, tiles_w = -(-canvas_h // TILE), -(-canvas_w // TILE)
     n_el = spans.shape[0]
     counts = np.zeros((bands, n_el), np.int64)
@@ -466,24 +512,35 @@ def _silhouette_kernel(tri, bbox, ranges, spans, mode, affine, grid, corners, mx
                 bx0, bx1, by0, by1 = bbox[f, 0], bbox[f, 1], bbox[f, 2], bbox[f, 3]
                 for ti in range(r0, r1):
                     for tj in range(ranges[f, 2], ranges[f, 3]):
+                        slot = (ti - tr0) * tiles_w + tj
+                        if stamp[slot] == e and bits[slot] == valid[ti, tj]:
+                            continue  # the element already covers the whole tile
                         if not _tile_may_hit(nodes, ti * tiles_w + tj, t, bx0, bx1, by0, by1):
                             continue
                         mask = np.uint64(0)
                         if in_front and _box_inside(nodes, ti * tiles_w + tj, t):
                             mask = valid[ti, tj]  # every ray of the tile is inside the face's cone
-                        for r in range(ti * TILE, min((ti + 1) * TILE, canvas_h) if mask == 0 else 0):
-                            for c in range(tj * TILE, min((tj + 1) * TILE, canvas_w)):
-                                x, y = _ray(mode, affine, grid, corners, r, c, mx, my, height, width)
-                                w0 = t[0] * x + t[1] * y + t[2]
-                                w1 = t[3] * x + t[4] * y + t[5]
-                                w2 = t[6] * x + t[7] * y + t[8]
-                                if w0 >= 0.0 and w1 >= 0.0 and w2 >= 0.0:
-                                    s = w0 + w1 + w2
-                                    if s > 0.0 and t[9] / s >= near:
-                                        bit = (r - ti * TILE) * TILE + c - tj * TILE
-                                        mask |= np.uint64(1) << np.uint64(bit)
+                        elif in_front and (mode == 0 or (ti + 1) * TILE <= my or ti * TILE >= my + height
+                                           or (tj + 1) * TILE <= mx or tj * TILE >= mx + width):
+                            c0 = tj * TILE
+                            n = min(TILE, canvas_w - c0)
+                            for r in range(ti * TILE, min((ti + 1) * TILE, canvas_h)):
+                                row = _row_bits(t, mode, affine, grid, corners, r, c0, n, mx, my, height, width)
+                                mask |= row << np.uint64((r - ti * TILE) * TILE)
+                            mask &= valid[ti, tj]
+                        else:
+                            for r in range(ti * TILE, min((ti + 1) * TILE, canvas_h)):
+                                for c in range(tj * TILE, min((tj + 1) * TILE, canvas_w)):
+                                    x, y = _ray(mode, affine, grid, corners, r, c, mx, my, height, width)
+                                    w0 = t[0] * x + t[1] * y + t[2]
+                                    w1 = t[3] * x + t[4] * y + t[5]
+                                    w2 = t[6] * x + t[7] * y + t[8]
+                                    if w0 >= 0.0 and w1 >= 0.0 and w2 >= 0.0:
+                                        s = w0 + w1 + w2
+                                        if s > 0.0 and t[9] / s >= near:
+                                            bit = (r - ti * TILE) * TILE + c - tj * TILE
+                                            mask |= np.uint64(1) << np.uint64(bit)
                         if mask:
-                            slot = (ti - tr0) * tiles_w + tj
                             if stamp[slot] != e:
                                 stamp[slot] = e
                                 bits[slot] = np.uint64(0)
