@@ -21,7 +21,13 @@ from bimlabel_core.dataset import write_crops, write_instance_png, write_overlay
 from bimlabel_core.image_header import image_size, read_photo
 from bimlabel_core.labels import extract_labels
 from bimlabel_core.poses import read_camera_table
-from bimlabel_core.render.base import DEFAULT_AMODAL_MARGIN, TIE_TOLERANCE_M, Scene, file_priority, get_renderer
+from bimlabel_core.render.base import (
+    DEFAULT_AMODAL_MARGIN,
+    TIE_TOLERANCE_M,
+    Scene,
+    file_priority,
+    get_renderer,
+)
 
 UNLABELLED_SEMANTIC = 255
 """Semantic PNG value of pixels showing an element that is there but not labelled (built but not
@@ -96,6 +102,8 @@ _LOCK = threading.Lock()
 _RENDER_SLOT = threading.Lock()
 """One photo renders at a time per process: the kernels already use every core, and full-size buffers
 of several photos at once would multiply peak memory; downloads and writes overlap it on other threads."""
+_DECODE_SLOT = threading.Lock()
+"""One photo decoded (overlay, crops) at a time per process: a 20 MP photo is 60 MB as pixels."""
 _MODELS: dict[str, object] = {}
 _RENDERERS: dict[tuple, object] = {}
 
@@ -156,6 +164,17 @@ def run_label_job(job: LabelJob, out_folder: Path) -> dict:
     return records
 
 
+def _decorate(job, name, photo, kept, chosen, category_of, guid, stem, tmp: Path) -> None:
+    """The overlay and the crops of one photo (the only steps that decode it)."""
+    image = read_photo(photo)
+    if name in job.overlay_names:
+        names = [f"{category_of[e]} {guid[e][:6]}" for e in kept]
+        write_overlay_jpg(image, chosen, names, tmp / "overlays" / f"{stem}.jpg")
+    if job.crops:
+        write_crops(image, chosen, [category_of[e] for e in kept], tmp, stem.replace("/", "__"),
+                    [guid[e] for e in kept], margin=job.crop_margin)
+
+
 def _stem(name: str) -> str:
     return name.rsplit(".", 1)[0]
 
@@ -172,17 +191,21 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
                          f"{pose.camera.width} x {pose.camera.height} px")
     with _RENDER_SLOT:
         rendering = renderer.render(pose.camera, pose.cam_from_world)
-        labels = extract_labels(rendering.element_index)
+        index, visible_px = rendering.element_index, rendering.visible_px
+        del rendering  # its depth buffer is not used: free it before the PNGs are written
+        labels = extract_labels(index)
         wanted = [e for e in sorted(labels) if labelled[e]]
-        full = renderer.full_silhouette_px(pose.camera, pose.cam_from_world, wanted, job.amodal_margin) \
-            if wanted else {}
-    kept = sorted((e for e in wanted if label_filter.keeps(labels[e], full[e])), key=lambda e: guid[e])
+        # full silhouettes (the costly part) only of elements the visible-pixel rule can keep
+        sized = [e for e in wanted if label_filter.keeps(labels[e], labels[e].area_px)]
+        full = renderer.full_silhouette_px(pose.camera, pose.cam_from_world, sized, job.amodal_margin) \
+            if sized else {}
+    kept = sorted((e for e in sized if label_filter.keeps(labels[e], full[e])), key=lambda e: guid[e])
     stem = _stem(name)
     table = semantic_table.copy()
     filtered = np.setdiff1d(np.array(wanted, np.int64), np.array(kept, np.int64))
     table[filtered] = UNLABELLED_SEMANTIC
-    write_semantic_png(rendering.element_index, table, tmp / "semantic" / f"{stem}.png")
-    write_instance_png(rendering.element_index, {e: k + 1 for k, e in enumerate(kept)},
+    write_semantic_png(index, table, tmp / "semantic" / f"{stem}.png")
+    write_instance_png(index, {e: k + 1 for k, e in enumerate(kept)},
                        tmp / "instances" / f"{stem}.png")
     chosen = [labels[e] for e in kept]
     ties = []
@@ -190,25 +213,22 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
         model = _model(job.model_folder)
         states = pq.read_table(job.states_path)
         exists = np.asarray(states.column("exists").to_numpy(zero_copy_only=False), bool)
-        other = _renderer(job, model, exists, reversed_ties=True).render(pose.camera, pose.cam_from_world)
-        differ = rendering.element_index != other.element_index
-        pairs, counts = np.unique(np.stack([rendering.element_index[differ], other.element_index[differ]]),
+        with _RENDER_SLOT:
+            other = _renderer(job, model, exists, reversed_ties=True).render(pose.camera, pose.cam_from_world)
+        differ = index != other.element_index
+        pairs, counts = np.unique(np.stack([index[differ], other.element_index[differ]]),
                                   axis=1, return_counts=True)
+        del other, differ
         ties = [[guid[a], guid[b], int(n)] for (a, b), n in zip(pairs.T, counts, strict=True) if a >= 0 and b >= 0]
     if name in job.overlay_names or job.crops:
-        image = read_photo(photo)
-        if name in job.overlay_names:
-            names = [f"{category_of[e]} {guid[e][:6]}" for e in kept]
-            write_overlay_jpg(image, chosen, names, tmp / "overlays" / f"{stem}.jpg")
-        if job.crops:
-            write_crops(image, chosen, [category_of[e] for e in kept], tmp, stem.replace("/", "__"),
-                        [guid[e] for e in kept], margin=job.crop_margin)
+        with _DECODE_SLOT:
+            _decorate(job, name, photo, kept, chosen, category_of, guid, stem, tmp)
     return {
         "name": name, "width": width, "height": height,
         "labels": [{"element": int(e), "ifc_guid": guid[e], "ifc_class": ifc_class[e],
                     "category": category_of[e], "area_px": labels[e].area_px,
                     "bbox_xywh": list(labels[e].bbox_xywh), "counts": labels[e].counts,
                     "px_count_all": int(full[e])} for e in kept],
-        "visible_px": {guid[e]: int(c) for e, c in sorted(rendering.visible_px.items())},
+        "visible_px": {guid[e]: int(c) for e, c in sorted(visible_px.items())},
         "ties": ties,
     }

@@ -14,6 +14,7 @@ Rows of tiles are split into bands rendered in parallel, each band writing only 
 
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 
 import numba
@@ -113,18 +114,15 @@ class NumbaRenderer:
         self.ranges = scene.element_ranges()
         # one slot more, read for index -1 (empty pixel: priority never compared since depth is inf)
         self.priority = np.append(scene.priorities(), np.int32(0)).astype(np.int32)
-        self._grids: OrderedDict = OrderedDict()
-        self._rays: OrderedDict = OrderedDict()
         self.bands = max(1, numba.get_num_threads()) * 4
 
     def _image_grid(self, camera: Camera) -> np.ndarray | None:
         if camera.is_pinhole:
             return None
-        return _cached(self._grids, camera, lambda: pixel_grid_rays(camera, (0, 0), np.float32))
+        return _cached(_GRIDS, camera, lambda: pixel_grid_rays(camera, (0, 0), np.float32))
 
     def _camera_rays(self, camera: Camera, margin_px: tuple[int, int]) -> _Rays:
-        return _cached(self._rays, (camera, margin_px),
-                       lambda: _Rays(camera, margin_px, self._image_grid(camera)))
+        return _cached(_RAYS, (camera, margin_px), lambda: _Rays(camera, margin_px, self._image_grid(camera)))
 
     def _triangles(self, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         matrix = pose_matrix(cam_from_world)
@@ -160,14 +158,22 @@ class NumbaRenderer:
         return out
 
 
+_GRIDS: OrderedDict = OrderedDict()
+_RAYS: OrderedDict = OrderedDict()
+_CACHE_LOCK = threading.RLock()
+"""Per-camera ray tables depend on the camera only, so every renderer in the process shares them (a
+20 MP distorted camera's take about 350 MB); the most recently used _CAMERA_CACHE_SIZE are kept."""
+
+
 def _cached(cache: OrderedDict, key, build):
-    if key in cache:
-        cache.move_to_end(key)
-        return cache[key]
-    value = cache[key] = build()
-    while len(cache) > _CAMERA_CACHE_SIZE:
-        cache.popitem(last=False)
-    return value
+    with _CACHE_LOCK:
+        if key in cache:
+            cache.move_to_end(key)
+            return cache[key]
+        value = cache[key] = build()
+        while len(cache) > _CAMERA_CACHE_SIZE:
+            cache.popitem(last=False)
+        return value
 
 
 @numba.njit(cache=True, inline="always")
