@@ -35,6 +35,10 @@ from bimlabel_core.render.base import (
 
 TILE = 8
 _CAMERA_CACHE_SIZE = 4
+BOX_MARGIN_M = 0.01
+"""A camera this close to a solid's bounding box draws all of its faces (it may be inside)."""
+WELD_M = 1e-5
+"""Vertices this close are one vertex when deciding whether an element's mesh is a closed solid."""
 
 
 class _Rays:
@@ -71,6 +75,64 @@ class _Rays:
                                          self.canvas_w, self.mx, self.my, self.height, self.width, self.tiles_h,
                                          self.tiles_w, with_rows)
         self.nodes, self.level_info = _pyramid(bounds)
+
+
+def closed_solids(vertices: np.ndarray, faces: np.ndarray, face_element: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per face, which of its sides is never the first surface seen from outside its element: +1 when
+    a face with det = v0 . (v1 x v2) > 0 in the camera frame faces away (the element is a closed,
+    consistently oriented mesh of positive volume), -1 for such a mesh of negative volume, 0 for
+    every face of an element that is not closed (never culled). And per element its bounding box
+    (n, 2, 3) in the world frame.
+
+    From outside a closed solid, a ray meets a face turned towards the camera before any turned away,
+    so dropping the turned-away faces changes no pixel of the z-buffer or of a full silhouette; from
+    inside its bounding box nothing is dropped. Closed: every directed edge occurs once and its reverse
+    once, vertices welded within WELD_M."""
+    n_el = int(face_element.max()) + 1 if len(face_element) else 0
+    box = np.zeros((n_el, 2, 3))
+    if not len(faces):
+        return np.zeros(0, np.int8), box
+    used = faces.reshape(-1)
+    corners = vertices[used].reshape(-1, 3, 3)
+    lo, hi = corners.min(axis=1), corners.max(axis=1)
+    box[:, 0], box[:, 1] = np.inf, -np.inf
+    np.minimum.at(box[:, 0], face_element, lo)
+    np.maximum.at(box[:, 1], face_element, hi)
+    _, weld = np.unique(np.round(vertices / WELD_M).astype(np.int64), axis=0, return_inverse=True)
+    ids = weld.reshape(-1)[faces]
+    closed = np.ones(n_el, bool)
+    degenerate = (ids[:, 0] == ids[:, 1]) | (ids[:, 1] == ids[:, 2]) | (ids[:, 2] == ids[:, 0])
+    closed[face_element[degenerate]] = False
+    element = np.repeat(face_element, 3)
+    start, end = ids.reshape(-1), ids[:, [1, 2, 0]].reshape(-1)
+    forward = np.stack([element, start, end], axis=1)
+    backward = np.stack([element, end, start], axis=1)
+    forward = forward[np.lexsort(forward.T[::-1])]
+    backward = backward[np.lexsort(backward.T[::-1])]
+    closed[forward[(forward != backward).any(axis=1), 0]] = False
+    repeated = (forward[1:] == forward[:-1]).all(axis=1)
+    closed[forward[1:][repeated, 0]] = False
+    present = np.isfinite(box[:, 0, 0])
+    centre = np.where(present[:, None], (np.where(present[:, None, None], box, 0.0)).sum(axis=1) / 2, 0.0)
+    a, b, c = (corners[:, k] - centre[face_element] for k in range(3))
+    volume = np.zeros(n_el)
+    np.add.at(volume, face_element, np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0)
+    size = np.prod(np.maximum(box[:, 1] - box[:, 0], 1e-9), axis=1)
+    sign = np.where(volume > 1e-9 * size, 1, np.where(volume < -1e-9 * size, -1, 0))
+    return np.where(closed, sign, 0).astype(np.int8)[face_element], box
+
+
+@numba.njit(cache=True, parallel=True)
+def _drop_back_faces(v, faces, cull, bbox):
+    """Empty the box (so no tile is ever visited) of faces turned away: sign(det) == cull[f] != 0."""
+    for f in numba.prange(faces.shape[0]):
+        if cull[f] == 0:
+            continue
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        det = (v[a, 0] * (v[b, 1] * v[c, 2] - v[b, 2] * v[c, 1]) + v[a, 1] * (v[b, 2] * v[c, 0] - v[b, 0] * v[c, 2])
+               + v[a, 2] * (v[b, 0] * v[c, 1] - v[b, 1] * v[c, 0]))
+        if (det > 0.0 and cull[f] > 0) or (det < 0.0 and cull[f] < 0):
+            bbox[f, 0], bbox[f, 1], bbox[f, 2], bbox[f, 3] = np.inf, -np.inf, np.inf, -np.inf
 
 
 def _pinhole(camera: Camera) -> tuple[float, float, float, float]:
@@ -114,6 +176,7 @@ class NumbaRenderer:
         self.ranges = scene.element_ranges()
         # one slot more, read for index -1 (empty pixel: priority never compared since depth is inf)
         self.priority = np.append(scene.priorities(), np.int32(0)).astype(np.int32)
+        self.face_cull, self.element_box = closed_solids(self.vertices, self.faces, self.face_element)
         self.bands = max(1, numba.get_num_threads()) * 4
 
     def _image_grid(self, camera: Camera) -> np.ndarray | None:
@@ -125,9 +188,17 @@ class NumbaRenderer:
         return _cached(_RAYS, (camera, margin_px), lambda: _Rays(camera, margin_px, self._image_grid(camera)))
 
     def _triangles(self, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Faces in the camera frame (_setup_triangles), back faces of closed solids removed (their
+        box emptied) unless the camera is inside the solid's box."""
         matrix = pose_matrix(cam_from_world)
         vertices_cam = self.vertices @ matrix[:, :3].T + matrix[:, 3]
-        return _setup_triangles(vertices_cam, self.faces, NEAR_M)
+        tri, bbox = _setup_triangles(vertices_cam, self.faces, NEAR_M)
+        centre = -matrix[:, :3].T @ matrix[:, 3]
+        lo, hi = self.element_box[:, 0], self.element_box[:, 1]
+        around = ((lo - BOX_MARGIN_M <= centre) & (centre <= hi + BOX_MARGIN_M)).all(axis=1)
+        cull = np.where(around[self.face_element], np.int8(0), self.face_cull)
+        _drop_back_faces(vertices_cam, self.faces, cull, bbox)
+        return tri, bbox
 
     def render(self, camera: Camera, cam_from_world: npt.ArrayLike) -> Rendering:
         check_renderable(camera)
