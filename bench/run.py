@@ -31,6 +31,12 @@ def main() -> int:
         benches["startup"] = startup.bench_startup
     except ImportError:
         pass
+    try:
+        from bench import dask_runner
+
+        benches["dask"] = dask_runner.bench_dask_runner
+    except ImportError:
+        pass
     parser = argparse.ArgumentParser(prog="python -m bench.run")
     parser.add_argument("--only", action="append", choices=sorted(benches), help="run only these")
     parser.add_argument("--quick", action="store_true", help="smaller variants, fewer repeats")

@@ -11,6 +11,8 @@ EXIT_OK, EXIT_PARTIAL, EXIT_BAD_INPUT = 0, 1, 2
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from flows.task_runners import DASK_WORKERS, RUNNERS
+
     parser = argparse.ArgumentParser(
         prog="bimlabel",
         description="Label construction-site photos from a 4D BIM model and SfM camera poses.",
@@ -29,6 +31,12 @@ def build_parser() -> argparse.ArgumentParser:
     label.add_argument("--quiet", action="store_true", help="only warnings and the final summary")
     label.add_argument("--dry-run", action="store_true",
                        help="check the site file, model, reconstructions and photos; render nothing")
+    label.add_argument("--runner", choices=RUNNERS, default="threads",
+                       help="where photo batches run: threads in this process (default) or a Dask cluster")
+    label.add_argument("--dask-address", default=None, metavar="tcp://HOST:PORT",
+                       help="scheduler of a running Dask cluster (--runner dask; default: a temporary local one)")
+    label.add_argument("--dask-workers", type=int, default=None, metavar="N",
+                       help=f"worker processes of the temporary local Dask cluster (default {DASK_WORKERS})")
 
     validate = commands.add_parser("validate", help="compare auto labels with manual COCO labels")
     validate.add_argument("auto", type=Path, help="COCO json of the automatic labels")
@@ -77,18 +85,24 @@ def _inspect(args: argparse.Namespace) -> int:
 
 def _label(args: argparse.Namespace) -> int:
     from flows.runtime import check_site_inputs, configure_prefect
+    from flows.task_runners import DASK_WORKERS, check_dask_scheduler, check_runner_options, check_workers_reach_api
 
     site = check_site_inputs(args.site, args.date or None, args.backend)
+    check_runner_options(args.runner, args.dask_address, args.dask_workers)
+    worker_hosts = check_dask_scheduler(args.dask_address) if args.dask_address else ()
     if args.dry_run:
         from flows.runtime import dry_run
 
         print(dry_run(site, args.date or None))
         return EXIT_OK
     configure_prefect(quiet=args.quiet)
+    if worker_hosts:
+        check_workers_reach_api(args.dask_address, worker_hosts)
     from flows.label_site import label_site
 
     report = label_site(str(site.path), out=str(args.out.absolute()), dates=args.date or None,
-                        backend=args.backend, seed=args.seed, batch_size=args.batch_size)
+                        backend=args.backend, seed=args.seed, batch_size=args.batch_size, runner=args.runner,
+                        dask_address=args.dask_address, dask_workers=args.dask_workers or DASK_WORKERS)
     return _print_report(report, args.out / site.name)
 
 

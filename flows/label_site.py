@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Literal
 
 from prefect import flow, get_run_logger, task
 from prefect.cache_policies import NO_CACHE
@@ -21,6 +22,7 @@ from bimlabel_core.ifc_model import IngestSettings
 from bimlabel_core.label_batch import LabelJob
 from bimlabel_core.schedule import load_schedule, write_schedule_table
 from bimlabel_core.site import COMPUTED, is_url, read_site
+from flows.task_runners import DASK_WORKERS, THREAD_WORKERS, task_runner_for
 from tasks.fetch import fetch_photos, list_photos, local_input
 from tasks.model import load_model_folder
 from tasks.poses import observation_cameras
@@ -51,7 +53,7 @@ def site_schedule(schedule_path: str | None, ifc_paths: list[str], cache_dir: st
 
 
 @flow(name="label-observation", flow_run_name="{site_name}-{date}",
-      task_runner=ThreadPoolTaskRunner(max_workers=4))
+      task_runner=ThreadPoolTaskRunner(max_workers=THREAD_WORKERS))
 def label_observation(site_file: str, site_name: str, date: str, model_folder: str, categories: tuple[str, ...],
                       schedule: str | None, ifc_paths: list[str], site_out: str, backend: str,
                       batch_size: int) -> dict:
@@ -111,9 +113,13 @@ def label_observation(site_file: str, site_name: str, date: str, model_folder: s
 
 @flow(name="label-site", flow_run_name="{site_file}")
 def label_site(site_file: str, out: str = "out", dates: list[str] | None = None, backend: str | None = None,
-               seed: int | None = None, batch_size: int | None = None) -> dict:
+               seed: int | None = None, batch_size: int | None = None,
+               runner: Literal["threads", "dask"] = "threads", dask_address: str | None = None,
+               dask_workers: int = DASK_WORKERS) -> dict:
     """Label a site: every observation, or only `dates`; the dataset always holds every observation
-    whose results are in the cache (so a rerun of one date keeps the others)."""
+    whose results are in the cache (so a rerun of one date keeps the others). runner: where the photo
+    batches run (flows.task_runners): threads in this process, or a Dask cluster (the scheduler at
+    dask_address, else a temporary local one of dask_workers processes for the whole run)."""
     site = read_site(site_file)
     site_out = Path(out) / site.name
     cache = site_out / "cache"
@@ -124,10 +130,12 @@ def label_site(site_file: str, out: str = "out", dates: list[str] | None = None,
     schedule = site_schedule(schedule_path, ifc_paths, str(cache))
     backend = backend or site.render.backend
     batch_size = batch_size or site.render.batch_size
-    for observation in site.observations_for(dates):
-        date = observation.date.isoformat()
-        label_observation(str(site.path), site.name, date, model_folder, config.categories, schedule, ifc_paths,
-                          str(site_out), backend, batch_size)
+    with task_runner_for(runner, dask_address, dask_workers) as task_runner:
+        observe = label_observation.with_options(task_runner=task_runner)
+        for observation in site.observations_for(dates):
+            date = observation.date.isoformat()
+            observe(str(site.path), site.name, date, model_folder, config.categories, schedule, ifc_paths,
+                    str(site_out), backend, batch_size)
     manifests = []
     for observation in site.observations:
         path = cache / "observations" / observation.date.isoformat() / "manifest.json"
