@@ -220,6 +220,11 @@ class NumbaRenderer:
         tri, bbox = self._triangles(cam_from_world)
         wanted = [e for e in sorted(set(int(e) for e in elements)) if e in self.ranges]
         spans = np.array([self.ranges[e] for e in wanted], np.int64).reshape(-1, 2)
+        if len(wanted):  # only the faces of the wanted elements, one run after the other
+            faces = np.concatenate([np.arange(a, b) for a, b in spans])
+            tri, bbox = tri[faces], bbox[faces]
+            ends = np.cumsum(spans[:, 1] - spans[:, 0])
+            spans = np.stack([ends - (spans[:, 1] - spans[:, 0]), ends], axis=1)
         ranges = _tile_ranges(bbox, rays.nodes, rays.level_info)
         counts = _silhouette_kernel(tri, bbox, ranges, spans, rays.mode, rays.affine, rays.grid, rays.corners,
                                     rays.mx, rays.my, rays.height, rays.width, rays.canvas_h, rays.canvas_w,
