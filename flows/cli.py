@@ -84,9 +84,10 @@ def _inspect(args: argparse.Namespace) -> int:
 
 
 def _label(args: argparse.Namespace) -> int:
-    from flows.runtime import check_site_inputs, configure_prefect
+    from flows.runtime import check_site_inputs, start_prefect
     from flows.task_runners import DASK_WORKERS, check_dask_scheduler, check_runner_options, check_workers_reach_api
 
+    prefect_ready = None if args.dry_run else start_prefect(quiet=args.quiet)  # starts while inputs are checked
     site = check_site_inputs(args.site, args.date or None, args.backend)
     check_runner_options(args.runner, args.dask_address, args.dask_workers)
     worker_hosts = check_dask_scheduler(args.dask_address) if args.dask_address else ()
@@ -95,7 +96,7 @@ def _label(args: argparse.Namespace) -> int:
 
         print(dry_run(site, args.date or None))
         return EXIT_OK
-    configure_prefect(quiet=args.quiet)
+    prefect_ready()
     if worker_hosts:
         check_workers_reach_api(args.dask_address, worker_hosts)
     from flows.label_site import label_site

@@ -5,14 +5,21 @@ from __future__ import annotations
 import atexit
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 
 def configure_prefect(quiet: bool = False) -> None:
+    """start_prefect, then wait until the API is ready."""
+    start_prefect(quiet)()
+
+
+def start_prefect(quiet: bool = False) -> Callable[[], None]:
     """Settings for a local run, set before Prefect is imported (a user's own environment wins), and
     the API the run reports to: PREFECT_API_URL when set, else the background server when it is up,
-    else a temporary server started now and stopped when the process exits (flows.server). Prefect
-    and the flows are imported while that server starts, so the two start-ups overlap."""
+    else a temporary server launched now and stopped when the process exits (flows.server). Returns
+    what to call before the first flow run: it imports Prefect and the flows (while that server starts,
+    so the two start-ups overlap) and waits until the server answers."""
     defaults = {
         "PREFECT_SERVER_ANALYTICS_ENABLED": "false",  # no telemetry calls from a closed network
         "PREFECT_LOGGING_LEVEL": "WARNING" if quiet else "INFO",
@@ -22,20 +29,25 @@ def configure_prefect(quiet: bool = False) -> None:
         defaults["BIMLABEL_PROGRESS"] = "1"
     for key, value in defaults.items():
         os.environ.setdefault(key, value)
-    if "PREFECT_API_URL" in os.environ:
-        return
-    from flows import server
+    temporary = None
+    if "PREFECT_API_URL" not in os.environ:
+        from flows import server
 
-    url = server.running_server()
-    if url:
-        os.environ["PREFECT_API_URL"] = url
-        return
-    temporary = server.TemporaryServer()
-    atexit.register(temporary.stop)  # registered before Prefect's own exit hooks, so it runs after them
-    os.environ["PREFECT_API_URL"] = temporary.api_url  # read by Prefect's settings when it is imported
-    import flows.label_site  # noqa: F401  (Prefect and the flows, imported while the server starts)
+        url = server.running_server()
+        if url:
+            os.environ["PREFECT_API_URL"] = url
+        else:
+            temporary = server.TemporaryServer()
+            atexit.register(temporary.stop)  # registered before Prefect's exit hooks, so it runs after them
+            os.environ["PREFECT_API_URL"] = temporary.api_url  # read by Prefect's settings at its import
 
-    temporary.url()  # waits until it answers
+    def ready() -> None:
+        import flows.label_site  # noqa: F401
+
+        if temporary is not None:
+            temporary.url()  # waits until it answers
+
+    return ready
 
 
 def dry_run(site, dates: list[str] | None) -> str:
