@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
 import sys
 from pathlib import Path
@@ -60,14 +61,37 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line; argv None: this process is the `bimlabel` program (sys.argv)."""
     args = build_parser().parse_args(argv)
     handler = {"inspect": _inspect, "label": _label, "validate": _validate, "demo": _demo,
                "server": _server}[args.command]
+    if argv is None and args.command in ("label", "demo"):
+        atexit.register(_exit_without_teardown)  # first registered, so it runs after Prefect's exit hooks
     try:
-        return handler(args)
+        code = handler(args)
     except ValueError as exc:
         print(f"bimlabel {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        code = EXIT_BAD_INPUT
+    _EXIT_CODE.append(code)
+    return code
+
+
+_EXIT_CODE: list[int] = []
+
+
+def _exit_without_teardown() -> None:
+    """The last exit hook of a label run: every other hook (Prefect's event and log flushes, the
+    temporary server's stop) has run, so end the process now instead of letting the interpreter free
+    every module and object it loaded (about half a second after a run)."""
+    if not _EXIT_CODE:
+        return  # an exception is on its way out: leave the exit to Python
+    import logging
+    import os
+
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(_EXIT_CODE[-1])
 
 
 def _inspect(args: argparse.Namespace) -> int:
