@@ -167,11 +167,8 @@ def write_jpeg(path: Path, spec: SiteSpec, seed: int = 0) -> int:
 
 
 def copy_photos(jpeg: Path, folder: Path, names: list[str]) -> None:
-    """Every name in folder as its own copy of one JPEG.
-
-    Not hard links: fsspec's SMB filesystem opens files with exclusive share access (its default
-    share_access=None), so two fetch threads opening one inode under two names get
-    STATUS_SHARING_VIOLATION, which bimlabel_core.fetch treats as permanent (EPERM, no retry)."""
+    """Every name in folder as its own copy of one JPEG (distinct files, as on a real share; the page
+    cache then holds them all, as a NAS's RAM would not, so fetch times are the SMB software path)."""
     folder.mkdir(parents=True, exist_ok=True)
     for name in names:
         shutil.copyfile(jpeg, folder / name)
