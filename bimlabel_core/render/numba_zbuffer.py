@@ -75,6 +75,14 @@ class _Rays:
                                          self.canvas_w, self.mx, self.my, self.height, self.width, self.tiles_h,
                                          self.tiles_w, with_rows)
         self.nodes, self.level_info = _pyramid(bounds)
+        # canvas tile columns lying wholly over the image, and how far each of their rows' true rays
+        # stray from the straight line between the row's end rays (silhouettes fill rows by intervals)
+        self.tj_first = -(-self.mx // TILE)
+        self.tj_end = max(self.tj_first, (self.mx + self.width) // TILE)
+        if self.mode == 1 and (self.mx or self.my):
+            self.deviation = _row_deviation(self.grid, self.mx, self.tj_first, self.tj_end)
+        else:
+            self.deviation = np.zeros((1, 1, 2), np.float32)
 
 
 def closed_solids(vertices: np.ndarray, faces: np.ndarray, face_element: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -133,6 +141,30 @@ def _drop_back_faces(v, faces, cull, bbox):
                + v[a, 2] * (v[b, 0] * v[c, 1] - v[b, 1] * v[c, 0]))
         if (det > 0.0 and cull[f] > 0) or (det < 0.0 and cull[f] < 0):
             bbox[f, 0], bbox[f, 1], bbox[f, 2], bbox[f, 3] = np.inf, -np.inf, np.inf, -np.inf
+
+
+@numba.njit(cache=True, parallel=True)
+def _row_deviation(grid, mx, tj_first, tj_end):
+    """Per image row and canvas tile column over the image: the largest |x - line| and |y - line| of
+    the tile row's rays, line being the straight interpolation between its first and last ray
+    (float32, rounded up)."""
+    height = grid.shape[0]
+    out = np.zeros((height, max(0, tj_end - tj_first), 2), np.float32)
+    for r in numba.prange(height):
+        for k in range(tj_end - tj_first):
+            c0 = (tj_first + k) * TILE - mx
+            x0, y0 = np.float64(grid[r, c0, 0]), np.float64(grid[r, c0, 1])
+            dx = (np.float64(grid[r, c0 + TILE - 1, 0]) - x0) / (TILE - 1)
+            dy = (np.float64(grid[r, c0 + TILE - 1, 1]) - y0) / (TILE - 1)
+            ex, ey = 0.0, 0.0
+            for u in range(TILE):
+                ex = max(ex, abs(np.float64(grid[r, c0 + u, 0]) - (x0 + dx * u)))
+                ey = max(ey, abs(np.float64(grid[r, c0 + u, 1]) - (y0 + dy * u)))
+            if not (np.isfinite(ex) and np.isfinite(ey)):
+                ex, ey = np.inf, np.inf
+            out[r, k, 0] = np.nextafter(np.float32(ex), np.float32(np.inf))
+            out[r, k, 1] = np.nextafter(np.float32(ey), np.float32(np.inf))
+    return out
 
 
 def _pinhole(camera: Camera) -> tuple[float, float, float, float]:
@@ -228,7 +260,8 @@ class NumbaRenderer:
         ranges = _tile_ranges(bbox, rays.nodes, rays.level_info)
         counts = _silhouette_kernel(tri, bbox, ranges, spans, rays.mode, rays.affine, rays.grid, rays.corners,
                                     rays.mx, rays.my, rays.height, rays.width, rays.canvas_h, rays.canvas_w,
-                                    rays.nodes, rays.valid, min(self.bands, rays.tiles_h), NEAR_M)
+                                    rays.nodes, rays.valid, rays.deviation, rays.tj_first, rays.tj_end,
+                                    min(self.bands, rays.tiles_h), NEAR_M)
         out = {int(e): 0 for e in elements}
         out.update({e: int(c) for e, c in zip(wanted, counts, strict=True)})
         return out
@@ -567,9 +600,69 @@ def _row_bits(t, mode, affine, grid, corners, r, c0, n, mx, my, height, width):
     return ((np.uint64(1) << np.uint64(hi - lo + 1)) - np.uint64(1)) << np.uint64(lo)
 
 
+@numba.njit(cache=True, inline="always")
+def _grid_row_bits(t, grid, deviation, ir, ic0, k):
+    """Bits u (0 <= u < TILE) of the image pixels (ir, ic0 + u) whose rays are inside a face wholly in
+    front, for a distorted camera: each edge function is within its bound `m` of its value on the
+    straight line between the row's end rays, so where the line's value exceeds m the pixel is
+    inside that edge for sure, where it is below -m outside for sure; only the pixels in between are
+    tested one by one. The same pixels as the per-pixel test, at a fraction of its cost."""
+    x0, y0 = np.float64(grid[ir, ic0, 0]), np.float64(grid[ir, ic0, 1])
+    dx = (np.float64(grid[ir, ic0 + TILE - 1, 0]) - x0) / (TILE - 1)
+    dy = (np.float64(grid[ir, ic0 + TILE - 1, 1]) - y0) / (TILE - 1)
+    ex, ey = np.float64(deviation[ir, k, 0]), np.float64(deviation[ir, k, 1])
+    if not (np.isfinite(x0) and np.isfinite(dx) and np.isfinite(ex)):
+        return _grid_row_bits_exact(t, grid, ir, ic0, 0, TILE - 1)
+    sure_lo, sure_hi, maybe_lo, maybe_hi = 0.0, TILE - 1.0, 0.0, TILE - 1.0
+    for j in range(3):
+        p, q, o = t[3 * j], t[3 * j + 1], t[3 * j + 2]
+        a = p * dx + q * dy
+        b = p * x0 + q * y0 + o
+        m = abs(p) * ex + abs(q) * ey + 1e-12 * (abs(p) + abs(q) + abs(o))
+        if a > 0.0:
+            sure_lo, maybe_lo = max(sure_lo, (m - b) / a), max(maybe_lo, (-m - b) / a)
+        elif a < 0.0:
+            sure_hi, maybe_hi = min(sure_hi, (m - b) / a), min(maybe_hi, (-m - b) / a)
+        else:
+            if b < m:
+                sure_lo = np.inf  # nothing is sure on this row
+            if b < -m:
+                return np.uint64(0)
+    if not (maybe_lo <= maybe_hi + 2.0):
+        return np.uint64(0)
+    lo = max(np.int64(np.ceil(max(maybe_lo, -1.0))) - 1, 0)
+    hi = min(np.int64(np.floor(min(maybe_hi, TILE + 1.0))) + 1, TILE - 1)
+    if not (sure_lo <= sure_hi):
+        return _grid_row_bits_exact(t, grid, ir, ic0, lo, hi)
+    s_lo = max(np.int64(np.floor(max(sure_lo, -1.0))) + 1, lo)
+    s_hi = min(np.int64(np.ceil(min(sure_hi, TILE + 1.0))) - 1, hi)
+    if s_lo > s_hi:
+        return _grid_row_bits_exact(t, grid, ir, ic0, lo, hi)
+    bits = ((np.uint64(1) << np.uint64(s_hi - s_lo + 1)) - np.uint64(1)) << np.uint64(s_lo)
+    if s_lo > lo:
+        bits |= _grid_row_bits_exact(t, grid, ir, ic0, lo, s_lo - 1)
+    if s_hi < hi:
+        bits |= _grid_row_bits_exact(t, grid, ir, ic0, s_hi + 1, hi)
+    return bits
+
+
+@numba.njit(cache=True, inline="always")
+def _grid_row_bits_exact(t, grid, ir, ic0, lo, hi):
+    """The per-pixel test over u in [lo, hi] of an image row (faces wholly in front)."""
+    bits = np.uint64(0)
+    for u in range(lo, hi + 1):
+        x, y = np.float64(grid[ir, ic0 + u, 0]), np.float64(grid[ir, ic0 + u, 1])
+        w0 = t[0] * x + t[1] * y + t[2]
+        w1 = t[3] * x + t[4] * y + t[5]
+        w2 = t[6] * x + t[7] * y + t[8]
+        if w0 >= 0.0 and w1 >= 0.0 and w2 >= 0.0 and w0 + w1 + w2 > 0.0:
+            bits |= np.uint64(1) << np.uint64(u)
+    return bits
+
+
 @numba.njit(cache=True, parallel=True)
 def _silhouette_kernel(tri, bbox, ranges, spans, mode, affine, grid, corners, mx, my, height, width,
-                       canvas_h, canvas_w, nodes, valid, bands, near):
+                       canvas_h, canvas_w, nodes, valid, deviation, tj_first, tj_end, bands, near):
     """Pixels of each element's union of faces (no occlusion) on the canvas: one 64-bit mask per tile,
     stamped with the element being counted, so no per-element image is ever allocated. A tile the
     element already covers whole is skipped; rows whose rays are linear (pinhole, or outside the image)
@@ -602,6 +695,12 @@ def _silhouette_kernel(tri, bbox, ranges, spans, mode, affine, grid, corners, mx
                         mask = np.uint64(0)
                         if in_front and _box_inside(nodes, ti * tiles_w + tj, t):
                             mask = valid[ti, tj]  # every ray of the tile is inside the face's cone
+                        elif (in_front and mode == 1 and tj_first <= tj < tj_end and ti * TILE >= my
+                              and (ti + 1) * TILE <= my + height):  # over the image: true rays, by rows
+                            for r in range(ti * TILE, (ti + 1) * TILE):
+                                row = _grid_row_bits(t, grid, deviation, r - my, tj * TILE - mx, tj - tj_first)
+                                mask |= row << np.uint64((r - ti * TILE) * TILE)
+                            mask &= valid[ti, tj]
                         elif in_front and (mode == 0 or (ti + 1) * TILE <= my or ti * TILE >= my + height
                                            or (tj + 1) * TILE <= mx or tj * TILE >= mx + width):
                             c0 = tj * TILE
