@@ -8,35 +8,26 @@ import traceback
 
 from bench.common import RESULTS
 
+BENCHES = {
+    "render": "bench.render:bench_render",
+    "ingest": "bench.ingest:bench_ingest",
+    "scaling": "bench.scaling:bench_scaling",
+    "prefect_overhead": "bench.prefect_overhead:bench_prefect_overhead",
+    "startup": "bench.startup:bench_startup",
+    "dask": "bench.dask_runner:bench_dask_runner",
+    "accuracy": "bench.accuracy:bench_accuracy",
+    "pipeline": "bench.pipeline:bench_pipeline",
+}
+"""name -> module:function, run in this order (the longest last)."""
+
 
 def main() -> int:
-    from bench import ingest, render
+    import importlib
 
-    benches = {"render": render.bench_render, "ingest": ingest.bench_ingest}
-    try:
-        from bench import pipeline
-
-        benches["pipeline"] = pipeline.bench_pipeline
-    except ImportError:
-        pass
-    try:
-        from bench import accuracy
-
-        benches["accuracy"] = accuracy.bench_accuracy
-    except ImportError:
-        pass
-    try:
-        from bench import startup
-
-        benches["startup"] = startup.bench_startup
-    except ImportError:
-        pass
-    try:
-        from bench import dask_runner
-
-        benches["dask"] = dask_runner.bench_dask_runner
-    except ImportError:
-        pass
+    benches = {}
+    for name, target in BENCHES.items():
+        module, function = target.split(":")
+        benches[name] = lambda quick, m=module, f=function: getattr(importlib.import_module(m), f)(quick=quick)
     parser = argparse.ArgumentParser(prog="python -m bench.run")
     parser.add_argument("--only", action="append", choices=sorted(benches), help="run only these")
     parser.add_argument("--quick", action="store_true", help="smaller variants, fewer repeats")
