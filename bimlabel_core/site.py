@@ -134,7 +134,7 @@ class RenderSettings:
     """``[render]``: the renderer and how photos are grouped into tasks."""
 
     backend: str = "numba"
-    """Renderer backend by name (``bimlabel_core.render.base.BACKENDS``)."""
+    """Renderer backend by name (``bimlabel_core.render.BACKENDS``)."""
     batch_size: int = 16
     """Photos rendered per task; larger batches mean fewer, longer tasks."""
     prefer: tuple[str, ...] = ()
@@ -407,7 +407,7 @@ def _split(ctx: _Context, value: Any) -> SplitSettings:
 
 
 def _render(ctx: _Context, value: Any) -> RenderSettings:
-    from bimlabel_core.render.base import BACKENDS
+    from bimlabel_core.render import BACKENDS
 
     ctx.check_keys(value, "render", ("backend", "batch_size", "prefer", "tie_tolerance_m"))
     prefer = value.get("prefer", [])

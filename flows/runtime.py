@@ -81,7 +81,7 @@ def dry_run(site, dates: list[str] | None) -> str:
 def check_site_inputs(site_file: Path, dates: list[str] | None, backend: str | None):
     """The site file, validated, with every local input it names present; ValueError (exit 2, nothing
     written) naming the file and the problem otherwise. Remote inputs are checked when fetched."""
-    from bimlabel_core.render.base import BACKENDS
+    from bimlabel_core.render import BACKENDS
     from bimlabel_core.site import is_url, read_site
 
     site = read_site(site_file)

@@ -2,8 +2,9 @@
 
 A pixel belongs to the element hit first by the ray through its centre (COLMAP convention: the centre
 of the top-left pixel is (0.5, 0.5)) under the camera's own lens model. Backends are chosen by name and
-imported only when chosen; `reference` casts one ray per pixel and is the truth the others are
-tested against.
+imported only when chosen: `numba` (the default, an exact z-buffer on the CPU), `opengl` (moderngl on EGL:
+undistorted pinhole tiles rasterised, then every pixel resolved on its true ray) and `reference` (one
+Embree ray per pixel), the truth the others are tested against.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bimlabel_core.camera_models import Camera, unsupported_for_rendering
+from bimlabel_core.render import BACKENDS
 
 NEAR_M = 1e-4
 """Surfaces closer to the camera centre than this (z, metres) are not drawn."""
@@ -26,10 +28,6 @@ flip between them under a tiny pose change."""
 DEFAULT_AMODAL_MARGIN = 1.0
 """Canvas margin for full silhouettes, as a fraction of the image size on each side (bop_toolkit: 1.0)."""
 
-BACKENDS = {
-    "numba": "bimlabel_core.render.numba_zbuffer:NumbaRenderer",
-    "reference": "bimlabel_core.render.reference:ReferenceRenderer",
-}
 
 
 @dataclass(frozen=True)
