@@ -1,7 +1,12 @@
 """`bimlabel server start|stop|status`: a background Prefect server that later runs find and use."""
 
+import os
+import signal
 import subprocess
 import sys
+import time
+
+import pytest
 
 from flows import server
 
@@ -27,3 +32,50 @@ def test_a_started_server_is_found_used_and_stopped(tmp_path, monkeypatch):
     finally:
         assert server.stop()
     assert not server.state_file().exists()
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for entry in os.listdir("/proc"):
+        try:
+            stat = open(f"/proc/{entry}/stat").read()
+        except OSError:
+            continue
+        if entry.isdigit() and int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+            found.append(int(entry))
+    return found
+
+
+def _gone(pid: int) -> bool:
+    try:
+        state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return True
+    return state == "Z"
+
+
+@pytest.mark.parametrize("ending", ["exits", "is-killed"])
+def test_a_runs_temporary_server_ends_with_the_run(tmp_path, ending):
+    """Without a server, a run starts its own (Prefect's app, on a free port) and it never outlives
+    the run: stopped at exit, and sent SIGTERM by the kernel when the run is killed with SIGKILL."""
+    env = {**os.environ, "PREFECT_HOME": str(tmp_path / "home")}
+    env.pop("PREFECT_API_URL", None)
+    code = ("import os, sys, time; from flows.runtime import configure_prefect; configure_prefect(quiet=True); "
+            "print(os.environ['PREFECT_API_URL'], flush=True); sys.stdin.readline()")
+    run = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
+                           text=True)
+    try:
+        url = run.stdout.readline().strip()
+        assert url.startswith("http://127.0.0.1:") and server._healthy(url)
+        (child,) = _children(run.pid)
+        if ending == "exits":
+            run.stdin.close()
+        else:
+            run.send_signal(signal.SIGKILL)
+        run.wait(timeout=30)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not (_gone(child) and not server._healthy(url)):
+            time.sleep(0.1)
+        assert _gone(child) and not server._healthy(url)
+    finally:
+        run.kill()
