@@ -1,4 +1,5 @@
-"""Render and label benchmarks: the default backend beside the paper's painter and per-pixel Embree."""
+"""Render and label benchmarks: the default backend beside the opengl backend, the paper's painter and
+per-pixel Embree."""
 
 from __future__ import annotations
 
@@ -77,11 +78,13 @@ def bench_render(quick: bool = False) -> dict:
     repeat = 2 if quick else 3
     scene = frame_scene(61_000)
     numba = get_renderer("numba", scene)
+    opengl, opengl_missing = _opengl(scene)
     rows = {}
     for width, height in ((1920, 1080), (5472, 3648)):
         cam = camera(width, height)
         numba.render(cam, POSE)
         t_numba = median_time(lambda cam=cam: numba.render(cam, POSE), repeat=repeat, warmup=0)
+        gl_columns = _opengl_columns(opengl, opengl_missing, numba, width, height, repeat)
         pinhole = camera(width, height, distorted=False)
         k_matrix = pinhole.calibration_matrix()
         start = time.perf_counter()
@@ -102,7 +105,7 @@ def bench_render(quick: bool = False) -> dict:
             "triangles": len(scene.faces), "numba_s": t_numba, "painter_cv2_s": t_painter,
             "painter_numpy_s": t_numpy, "embree_s": t_embree, "speedup_vs_painter_numpy": t_numpy / t_numba,
             "speedup_vs_painter_cv2": t_painter / t_numba, "speedup_vs_embree": t_embree / t_numba,
-            "visible_elements": len(visible), "labels_s": t_labels, "px_count_all_s": t_full,
+            "visible_elements": len(visible), "labels_s": t_labels, "px_count_all_s": t_full, **gl_columns,
         }
     big = frame_scene(1_000_000)
     big_renderer = get_renderer("numba", big)
@@ -113,6 +116,33 @@ def bench_render(quick: bool = False) -> dict:
                                                              repeat=repeat, warmup=0)}
     rows["peak_memory_20MP_mb"] = _peak_memory_20mp()
     return write_result("render", {"render": rows})
+
+
+def _opengl(scene: Scene):
+    """(the opengl backend for scene, None) or (None, why it cannot run here)."""
+    try:
+        return get_renderer("opengl", scene), None
+    except ValueError as exc:
+        return None, str(exc)
+
+
+def _opengl_columns(opengl, missing: str | None, numba, width: int, height: int, repeat: int) -> dict:
+    """The opengl backend beside numba in the same run: seconds per photo, distorted (the bench camera)
+    and undistorted, after a first call per camera (which lays the camera out once), and how many pixels
+    it gives the same element as numba."""
+    if opengl is None:
+        return {"opengl_s": None, "opengl_unavailable": missing}
+    columns = {}
+    for suffix, cam in (("", camera(width, height)), ("_pinhole", camera(width, height, distorted=False))):
+        ours = opengl.render(cam, POSE)
+        t_gl = median_time(lambda c=cam: opengl.render(c, POSE), repeat=repeat, warmup=0)
+        theirs = numba.render(cam, POSE)
+        columns[f"opengl{suffix}_s"] = t_gl
+        columns[f"opengl{suffix}_agrees_with_numba"] = float((ours.element_index == theirs.element_index).mean())
+        if suffix:
+            columns[f"numba{suffix}_s"] = median_time(lambda c=cam: numba.render(c, POSE), repeat=repeat, warmup=0)
+    columns["opengl_device"] = opengl.ctx.info["GL_RENDERER"]
+    return columns
 
 
 def _peak_memory_20mp() -> float:

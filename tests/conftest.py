@@ -38,6 +38,15 @@ def schependomlaan_model(schependomlaan_files):
     return load_model(schependomlaan_files, IngestSettings(), MODEL_CACHE)
 
 
+@pytest.fixture(scope="session")
+def tekla_model(shared_data):
+    """ifc/samples/tekla_mini_project.ifc (through the model cache)."""
+    from bimlabel_core.cache import load_model
+    from bimlabel_core.ifc_model import IngestSettings
+
+    return load_model([shared_data / "ifc" / "samples" / "tekla_mini_project.ifc"], IngestSettings(), MODEL_CACHE)
+
+
 # the real Samba server fixture (tests/smb_server.py)
 from tests.smb_server import smb_server  # noqa: E402, F401
 

@@ -4,66 +4,26 @@ import numpy as np
 import pytest
 
 from bimlabel_core.camera_models import Camera
-from bimlabel_core.ifc_model import IngestSettings, read_models
+from bimlabel_core.ifc_model import read_models
 from bimlabel_core.render.base import Scene, get_renderer
 from bimlabel_core.synth.ifc_builder import ModelBuilder
-from bimlabel_core.synth.trajectory import interior_views, look_at, orbit
+from bimlabel_core.synth.trajectory import look_at
+from tests.bimlabel_core.render_cases import CAMERAS, H, W, agreement, site_views
 
-W, H = 480, 360
 FAST_BACKENDS = ["numba"]
-
-CAMERAS = [
-    Camera("PINHOLE", W, H, np.array([400.0, 410.0, 241.0, 179.0])),
-    Camera("OPENCV", W, H, np.array([380.0, 380.0, 240.0, 180.0, -0.25, 0.04, 0.001, -0.0005])),
-    Camera("FULL_OPENCV", W, H, np.array([390.0, 392.0, 238.0, 182.0, -0.2, 0.05, 0.0008, 0.0006,
-                                          -0.01, 0.01, 0.002, 0.001])),
-    Camera("OPENCV_FISHEYE", W, H, np.array([220.0, 220.0, 240.0, 180.0, 0.05, -0.01, 0.002, -0.0004])),
-    Camera("SIMPLE_RADIAL", W, H, np.array([420.0, 240.0, 180.0, -0.08])),
-]
-
-
-def site_poses(model, n_outside: int = 14, n_inside: int = 8) -> list[np.ndarray]:
-    (x0, y0, z0), (x1, y1, z1) = model.bbox_m()
-    center = np.array([(x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2])
-    radius = 0.9 * max(x1 - x0, y1 - y0)
-    outside = orbit(center, radius, [z0 + 1.6, z1 + 4.0], per_ring=n_outside // 2)
-    inside = interior_views([(center[0], center[1]), (x0 + 0.3 * (x1 - x0), y0 + 0.4 * (y1 - y0))],
-                            per_point=n_inside // 2, height_m=z0 + 1.6)
-    return outside + inside
-
-
-def agreement(model, poses, backend):
-    scene = Scene.from_model(model)
-    fast, reference = get_renderer(backend, scene), get_renderer("reference", scene)
-    worst_pixels, worst_iou = 1.0, 1.0
-    for k, pose in enumerate(poses):
-        camera = CAMERAS[k % len(CAMERAS)]
-        a, b = fast.render(camera, pose), reference.render(camera, pose)
-        assert (b.element_index >= 0).mean() > 0.02, f"camera {k} sees almost nothing"
-        worst_pixels = min(worst_pixels, float((a.element_index == b.element_index).mean()))
-        for element, count in b.visible_px.items():
-            if count >= 1000:
-                inter = np.logical_and(a.element_index == element, b.element_index == element).sum()
-                union = np.logical_or(a.element_index == element, b.element_index == element).sum()
-                worst_iou = min(worst_iou, inter / union)
-    return worst_pixels, worst_iou
-
-
-@pytest.fixture(scope="module")
-def tekla_model(shared_data):
-    return read_models([shared_data / "ifc" / "samples" / "tekla_mini_project.ifc"], IngestSettings())
 
 
 @pytest.mark.parametrize("backend", FAST_BACKENDS)
 def test_backend_agrees_with_reference_on_schependomlaan(schependomlaan_model, backend):
-    pixels, iou = agreement(schependomlaan_model, site_poses(schependomlaan_model), backend)
-    assert pixels >= 0.998 and iou >= 0.99
+    model = schependomlaan_model
+    result = agreement(model, site_views(model), get_renderer(backend, Scene.from_model(model)))
+    assert result.worst_pixels >= 0.998 and result.worst_iou >= 0.99
 
 
 @pytest.mark.parametrize("backend", FAST_BACKENDS)
 def test_backend_agrees_with_reference_on_tekla(tekla_model, backend):
-    pixels, iou = agreement(tekla_model, site_poses(tekla_model), backend)
-    assert pixels >= 0.998 and iou >= 0.99
+    result = agreement(tekla_model, site_views(tekla_model), get_renderer(backend, Scene.from_model(tekla_model)))
+    assert result.worst_pixels >= 0.998 and result.worst_iou >= 0.99
 
 
 def column_and_wall(tmp_path, wall_y: float):
