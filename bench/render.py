@@ -151,7 +151,8 @@ def _peak_memory_20mp() -> float:
             "r = get_renderer('numba', frame_scene(61000)); c = camera(5472, 3648);"
             "x = r.render(c, POSE); extract_labels(x.element_index); r.full_silhouette_px(c, POSE, list(x.visible_px));"
             "print(json.dumps(peak_rss_mb()))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    for _ in range(2):  # the first run may compile kernels (LLVM's memory); the second is the figure
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
