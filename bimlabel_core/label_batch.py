@@ -102,6 +102,9 @@ _LOCK = threading.Lock()
 _RENDER_SLOT = threading.Lock()
 """One photo renders at a time per process: the kernels already use every core, and full-size buffers
 of several photos at once would multiply peak memory; downloads and writes overlap it on other threads."""
+_PHOTO_SLOTS = threading.BoundedSemaphore(2)
+"""Photos in flight per process, whatever the number of batch threads: one rendering while the one
+before writes its PNGs keeps the cores busy; more would only hold more full-size buffers."""
 _DECODE_SLOT = threading.Lock()
 """One photo decoded (overlay, crops) at a time per process: a 20 MP photo is 60 MB as pixels."""
 _MODELS: dict[str, object] = {}
@@ -154,8 +157,9 @@ def run_label_job(job: LabelJob, out_folder: Path) -> dict:
     def write(tmp: Path) -> None:
         for name in job.image_names:
             try:
-                records["images"].append(_label_one(job, name, poses, renderer, labelled, semantic_table,
-                                                    category_of, guid, ifc_class, label_filter, tmp))
+                with _PHOTO_SLOTS:
+                    records["images"].append(_label_one(job, name, poses, renderer, labelled, semantic_table,
+                                                        category_of, guid, ifc_class, label_filter, tmp))
             except ValueError as exc:
                 records["failed"].append([name, str(exc)])
         (tmp / "records.json").write_text(json.dumps(records, sort_keys=True, separators=(",", ":")))
