@@ -276,7 +276,8 @@ class _Failure(Exception):
 
 _AUTH_ERRORS = {"LogonFailure", "WrongPassword", "PasswordExpired", "SMBAuthenticationError",
                 "AuthenticationException", "BadAuthenticationType", "PasswordRequiredException"}
-_CONNECTION_ERRORS = {"SMBException", "SSHException", "EOFError", "TimeoutError"}
+_CONNECTION_ERRORS = {"SMBException", "SSHException", "EOFError", "TimeoutError", "EndpointConnectionError",
+                      "ConnectTimeoutError", "ReadTimeoutError", "ClientConnectorError", "ServerDisconnectedError"}
 
 
 def _error_kind(exc: BaseException) -> str:
@@ -315,7 +316,13 @@ class _Connector:
             raise ValueError(f"retries must be >= 0 and backoff_s non-empty and >= 0, got {retries}, "
                              f"{backoff_s}")
         self.url, self.protocol = url, protocol_of(url)
-        self.cls = fsspec.get_filesystem_class(self.protocol)
+        try:
+            self.cls = fsspec.get_filesystem_class(self.protocol)
+        except ImportError:
+            extra = {"s3": "s3", "sftp": "sftp", "smb": "smb"}.get(self.protocol)
+            hint = f"pip install 'bimlabel[{extra}]'" if extra else "install its fsspec backend"
+            raise ValueError(f"{redact_url(url)}: reading {self.protocol}:// needs a package that is missing "
+                             f"({hint})") from None
         self.kwargs = {**storage_options, **self.cls._get_kwargs_from_urls(url)}  # the URL's host wins
         if self.protocol == "smb":
             self.kwargs.setdefault("register_session_retries", 0)  # our retries wait instead
