@@ -413,10 +413,13 @@ _GATES_LOCK = threading.Lock()
 
 
 def _server_gates(server: tuple) -> tuple[threading.Lock, threading.BoundedSemaphore]:
-    """(login lock, transfer slots) shared by every fetch from one server in this process."""
+    """(login lock, transfer slots) shared by every fetch from one server in this process. SFTP gets
+    one slot: an fsspec SFTP filesystem is one paramiko SFTP channel, which concurrent reads from
+    several threads deadlock."""
     with _GATES_LOCK:
         if server not in _GATES:
-            _GATES[server] = (threading.Lock(), threading.BoundedSemaphore(MAX_TRANSFERS_PER_SERVER))
+            slots = 1 if server[0] == "sftp" else MAX_TRANSFERS_PER_SERVER
+            _GATES[server] = (threading.Lock(), threading.BoundedSemaphore(slots))
         return _GATES[server]
 
 

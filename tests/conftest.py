@@ -47,7 +47,8 @@ def tekla_model(shared_data):
     return load_model([shared_data / "ifc" / "samples" / "tekla_mini_project.ifc"], IngestSettings(), MODEL_CACHE)
 
 
-# the real Samba server fixture (tests/smb_server.py)
+# the real Samba server (tests/smb_server.py) and an SFTP server (tests/sftp_server.py)
+from tests.sftp_server import sftp_server  # noqa: E402, F401
 from tests.smb_server import smb_server  # noqa: E402, F401
 
 
