@@ -14,9 +14,6 @@ Rows of tiles are split into bands rendered in parallel, each band writing only 
 
 from __future__ import annotations
 
-import threading
-from collections import OrderedDict
-
 import numba
 import numpy as np
 import numpy.typing as npt
@@ -32,9 +29,9 @@ from bimlabel_core.render.base import (
     pose_matrix,
     visible_counts,
 )
+from bimlabel_core.render.camera_cache import CameraCache
 
 TILE = 8
-_CAMERA_CACHE_SIZE = 4
 BOX_MARGIN_M = 0.01
 """A camera this close to a solid's bounding box draws all of its faces (it may be inside)."""
 WELD_M = 1e-5
@@ -214,10 +211,10 @@ class NumbaRenderer:
     def _image_grid(self, camera: Camera) -> np.ndarray | None:
         if camera.is_pinhole:
             return None
-        return _cached(_GRIDS, camera, lambda: pixel_grid_rays(camera, (0, 0), np.float32))
+        return _GRIDS.get(camera, lambda: pixel_grid_rays(camera, (0, 0), np.float32))
 
     def _camera_rays(self, camera: Camera, margin_px: tuple[int, int]) -> _Rays:
-        return _cached(_RAYS, (camera, margin_px), lambda: _Rays(camera, margin_px, self._image_grid(camera)))
+        return _RAYS.get((camera, margin_px), lambda: _Rays(camera, margin_px, self._image_grid(camera)))
 
     def _triangles(self, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Faces in the camera frame (_setup_triangles), back faces of closed solids removed (their
@@ -267,22 +264,9 @@ class NumbaRenderer:
         return out
 
 
-_GRIDS: OrderedDict = OrderedDict()
-_RAYS: OrderedDict = OrderedDict()
-_CACHE_LOCK = threading.RLock()
-"""Per-camera ray tables depend on the camera only, so every renderer in the process shares them (a
-20 MP distorted camera's take about 350 MB); the most recently used _CAMERA_CACHE_SIZE are kept."""
-
-
-def _cached(cache: OrderedDict, key, build):
-    with _CACHE_LOCK:
-        if key in cache:
-            cache.move_to_end(key)
-            return cache[key]
-        value = cache[key] = build()
-        while len(cache) > _CAMERA_CACHE_SIZE:
-            cache.popitem(last=False)
-        return value
+_GRIDS = CameraCache()
+_RAYS = CameraCache()
+"""Per-camera ray tables depend on the camera only, so every renderer in the process shares them."""
 
 
 @numba.njit(cache=True, inline="always")

@@ -18,7 +18,6 @@ the counts are the numba backend's exact ones (its ray-cone kernel, over the sam
 from __future__ import annotations
 
 import weakref
-from collections import OrderedDict
 
 import moderngl  # imported with the module, so that get_renderer reports it missing as a ValueError
 import numpy as np
@@ -35,6 +34,7 @@ from bimlabel_core.render.base import (
     pose_matrix,
     visible_counts,
 )
+from bimlabel_core.render.camera_cache import CameraCache
 from bimlabel_core.render.gl_layout import VIEW_FROM_CAM, RenderLayout, Tile, canvas_tiles, render_layout
 from bimlabel_core.render.gl_programs import clip_from_view, current_context, programs, release_later, shared_context
 from bimlabel_core.render.gl_remap import block_boxes, faces_of_keys, resolve_tile
@@ -48,7 +48,6 @@ VIEW_COST_TEXELS_PER_FACE = 8.0
 """Drawing the scene into one more view costs about as much as this many texels per face (vertex work
 and triangle set-up against fragments, measured with llvmpipe): a wide lens takes a cube only when that
 saves more."""
-_CAMERA_CACHE_SIZE = 4
 _MAX_RANKS = 1 << 22  # pass B encodes rank / n_ranks in a float depth
 KEY_TOP = (1 << 30) - 1  # near-tie image: KEY_TOP - key, so an atomic max keeps the best key above the clear value
 
@@ -111,8 +110,8 @@ class OpenGLRenderer:
             self._vbo = self._gl.add(self.ctx.buffer(data.tobytes() if len(data) else bytes(16)))
             self._vaos = {name: self._gl.add(self.ctx.vertex_array(program, [_attributes(program, self._vbo)]))
                           for name, program in self.programs.items()}
-        self._layouts: OrderedDict = OrderedDict()
-        self._canvases: OrderedDict = OrderedDict()
+        self._layouts = CameraCache()
+        self._canvases = CameraCache()
         self._targets = None
         self._stamp = None
         self._mark = 0
@@ -139,7 +138,7 @@ class OpenGLRenderer:
                                    VIEW_COST_TEXELS_PER_FACE * len(self.faces))
             return rays.reshape(-1, 2), layout
 
-        return _cached(self._layouts, camera, build)
+        return self._layouts.get(camera, build)
 
     # ---- per photo --------------------------------------------------------------------------------
 
@@ -263,7 +262,7 @@ class OpenGLRenderer:
         if not wanted:
             return out
         fx, fy, cx, cy = (float(v) for v in camera.calibration_matrix()[[0, 1, 0, 1], [0, 1, 2, 2]])
-        tiles = _cached(self._canvases, (camera, mx, my), lambda: canvas_tiles(
+        tiles = self._canvases.get((camera, mx, my), lambda: canvas_tiles(
             fx, fy, cx, cy, camera.width + 2 * mx, camera.height + 2 * my, mx, my, self.max_tile))
         mgl, ctx, program = self._moderngl, self.ctx, self.programs["silhouette"]
         with self._context():
@@ -356,13 +355,3 @@ def _attributes(program, vbo) -> tuple:
         layout.append("1i4" if name in program else "4x")
         names += [name] if name in program else []
     return vbo, " ".join(layout), *names
-
-
-def _cached(cache: OrderedDict, key, build):
-    if key in cache:
-        cache.move_to_end(key)
-        return cache[key]
-    value = cache[key] = build()
-    while len(cache) > _CAMERA_CACHE_SIZE:
-        cache.popitem(last=False)
-    return value

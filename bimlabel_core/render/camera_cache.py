@@ -1,0 +1,30 @@
+"""Per-camera work kept between photos: a small least-recently-used cache, safe across threads."""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Hashable
+from typing import Any
+
+CAMERAS_KEPT = 4
+"""Entries each cache keeps (a 20 MP distorted camera's ray tables take about 350 MB)."""
+
+
+class CameraCache:
+    """key -> value built once by `build` and kept while among the CAMERAS_KEPT most recently used."""
+
+    def __init__(self, size: int = CAMERAS_KEPT):
+        self.size = size
+        self._entries: OrderedDict = OrderedDict()
+        self._lock = threading.RLock()
+
+    def get(self, key: Hashable, build: Callable[[], Any]) -> Any:
+        with self._lock:
+            if key in self._entries:
+                self._entries.move_to_end(key)
+                return self._entries[key]
+            value = self._entries[key] = build()
+            while len(self._entries) > self.size:
+                self._entries.popitem(last=False)
+            return value
