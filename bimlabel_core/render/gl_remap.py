@@ -12,7 +12,7 @@ every face of every element seen in the four buffers one texel around the window
 backend's tie rule: the best priority among the elements hit within tie_m of the nearest hit, then the
 nearest. Only an element that shows in none of those texels can be missed.
 
-The ray-face test is the numba backend's (numba_zbuffer._setup_triangles, once per photo): the ray
+The ray-face test is the numba backend's (numba_zbuffer._setup_triangles once per photo, cone_depth): the ray
 (x, y, 1) is inside a face when its three edge functions are >= 0, the camera-frame depth is
 z = det / (their sum), and hits nearer than `near` do not count. Faces are also boxed in blocks of
 BLOCK consecutive faces, so a pixel skips most of a large element's faces at once.
@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import numba
 import numpy as np
+
+from bimlabel_core.render.numba_zbuffer import cone_depth
 
 BLOCK = 8
 """Consecutive faces per block box."""
@@ -61,17 +63,7 @@ def _hit(tri, bbox, f, x, y, near):
     """Camera z [m] where the ray (x, y, 1) meets face f, inf when it misses."""
     if f < 0 or not _in_box(bbox, f, x, y):
         return np.inf
-    t = tri[f]
-    w0 = t[0] * x + t[1] * y + t[2]
-    w1 = t[3] * x + t[4] * y + t[5]
-    w2 = t[6] * x + t[7] * y + t[8]
-    if w0 >= 0.0 and w1 >= 0.0 and w2 >= 0.0:
-        s = w0 + w1 + w2
-        if s > 0.0:
-            z = t[9] / s
-            if z >= near:
-                return z
-    return np.inf
+    return cone_depth(tri[f], x, y, near)
 
 
 @numba.njit(cache=True, inline="always")

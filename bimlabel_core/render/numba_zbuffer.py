@@ -408,6 +408,22 @@ def _tile_ranges(bbox, nodes, level_info):
 
 
 @numba.njit(cache=True, inline="always")
+def cone_depth(t, x, y, near):
+    """Camera z [m] where the ray (x, y, 1) meets the face set up in t (_setup_triangles): inside its
+    three edge planes and at or beyond `near`; inf when it misses."""
+    w0 = t[0] * x + t[1] * y + t[2]
+    w1 = t[3] * x + t[4] * y + t[5]
+    w2 = t[6] * x + t[7] * y + t[8]
+    if w0 >= 0.0 and w1 >= 0.0 and w2 >= 0.0:
+        s = w0 + w1 + w2
+        if s > 0.0:
+            z = t[9] / s
+            if z >= near:
+                return z
+    return np.inf
+
+
+@numba.njit(cache=True, inline="always")
 def _box_may_hit(x0, x1, y0, y1, t, bx0, bx1, by0, by1):
     """False when the ray box [x0, x1] x [y0, y1] misses the face's box or lies outside one of its
     edge planes (the plane's value is largest at one corner of the box)."""
@@ -697,14 +713,9 @@ def _silhouette_kernel(tri, bbox, ranges, spans, mode, affine, grid, corners, mx
                             for r in range(ti * TILE, min((ti + 1) * TILE, canvas_h)):
                                 for c in range(tj * TILE, min((tj + 1) * TILE, canvas_w)):
                                     x, y = _ray(mode, affine, grid, corners, r, c, mx, my, height, width)
-                                    w0 = t[0] * x + t[1] * y + t[2]
-                                    w1 = t[3] * x + t[4] * y + t[5]
-                                    w2 = t[6] * x + t[7] * y + t[8]
-                                    if w0 >= 0.0 and w1 >= 0.0 and w2 >= 0.0:
-                                        s = w0 + w1 + w2
-                                        if s > 0.0 and t[9] / s >= near:
-                                            bit = (r - ti * TILE) * TILE + c - tj * TILE
-                                            mask |= np.uint64(1) << np.uint64(bit)
+                                    if cone_depth(t, x, y, near) < np.inf:
+                                        bit = (r - ti * TILE) * TILE + c - tj * TILE
+                                        mask |= np.uint64(1) << np.uint64(bit)
                         if mask:
                             if stamp[slot] != e:
                                 stamp[slot] = e
