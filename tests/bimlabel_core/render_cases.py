@@ -89,3 +89,24 @@ def site_views(model) -> list[tuple[Camera, np.ndarray]]:
     """The 22 site poses, the cameras of CAMERAS in turn (outside: poses 0-13, inside: 14-21)."""
     return [(CAMERAS[k % len(CAMERAS)], pose) for k, pose in enumerate(site_poses(model))]
 
+
+def check_camera_plane_case(folder, renderer_for, cameras) -> None:
+    """A floor under and behind the camera (its triangles cross the camera plane) and a wall wholly
+    behind it: the renderer made by renderer_for(scene) agrees with the reference on >= 99.8% of pixels
+    for every camera, never shows the wall, and shows the floor on > 20% of the image."""
+    from bimlabel_core.ifc_model import read_models
+    from bimlabel_core.synth.ifc_builder import ModelBuilder
+    from bimlabel_core.synth.trajectory import look_at
+
+    builder = ModelBuilder.new()
+    builder.box("IfcSlab", "floor", (-20.0, -20.0, -0.3), (40.0, 40.0, 0.3))  # under and behind the camera
+    builder.box("IfcWall", "behind", (-5.0, -6.0, 0.0), (10.0, 0.2, 3.0))
+    model = read_models([builder.write(folder / "floor.ifc")])
+    pose = look_at([0.0, 0.0, 1.5], [0.0, 10.0, 1.0])
+    scene = Scene.from_model(model)
+    renderer, reference = renderer_for(scene), get_renderer("reference", scene)
+    for camera in cameras:
+        a, b = renderer.render(camera, pose), reference.render(camera, pose)
+        assert (a.element_index == b.element_index).mean() >= 0.998, camera.model
+        assert model.column("name").index("behind") not in a.visible_px
+        assert a.visible_px[model.column("name").index("floor")] > 0.2 * W * H

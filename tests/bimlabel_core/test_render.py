@@ -8,7 +8,7 @@ from bimlabel_core.ifc_model import read_models
 from bimlabel_core.render.base import Scene, get_renderer
 from bimlabel_core.synth.ifc_builder import ModelBuilder
 from bimlabel_core.synth.trajectory import look_at
-from tests.bimlabel_core.render_cases import CAMERAS, H, W, agreement, site_views
+from tests.bimlabel_core.render_cases import CAMERAS, agreement, check_camera_plane_case, site_views
 
 FAST_BACKENDS = ["numba"]
 
@@ -65,18 +65,7 @@ def test_an_element_half_out_of_the_frame_is_half_visible(tmp_path, backend):
 
 
 def test_triangles_crossing_the_camera_plane_and_behind_it(tmp_path):
-    builder = ModelBuilder.new()
-    builder.box("IfcSlab", "floor", (-20.0, -20.0, -0.3), (40.0, 40.0, 0.3))  # under and behind the camera
-    builder.box("IfcWall", "behind", (-5.0, -6.0, 0.0), (10.0, 0.2, 3.0))
-    model = read_models([builder.write(tmp_path / "floor.ifc")])
-    pose = look_at([0.0, 0.0, 1.5], [0.0, 10.0, 1.0])
-    scene = Scene.from_model(model)
-    for camera in CAMERAS:
-        a = get_renderer("numba", scene).render(camera, pose)
-        b = get_renderer("reference", scene).render(camera, pose)
-        assert (a.element_index == b.element_index).mean() >= 0.998, camera.model
-        assert model.column("name").index("behind") not in a.visible_px
-        assert a.visible_px[model.column("name").index("floor")] > 0.2 * W * H
+    check_camera_plane_case(tmp_path, lambda scene: get_renderer("numba", scene), CAMERAS)
 
 
 def test_unknown_backend_and_spherical_camera_are_refused(tmp_path):

@@ -16,7 +16,14 @@ from bimlabel_core.render.base import Scene, get_renderer
 from bimlabel_core.render.gl_layout import render_layout
 from bimlabel_core.synth.ifc_builder import ModelBuilder
 from bimlabel_core.synth.trajectory import look_at
-from tests.bimlabel_core.render_cases import CAMERAS, WIDE_FISHEYE, H, W, agreement, site_poses, site_views
+from tests.bimlabel_core.render_cases import (
+    CAMERAS,
+    WIDE_FISHEYE,
+    agreement,
+    check_camera_plane_case,
+    site_poses,
+    site_views,
+)
 
 SILHOUETTE_TOLERANCE = (0.01, 3)
 """Undistorted camera: |opengl - numba| <= 1% of the count + 3 px per element (GL's fill rule and float32
@@ -97,18 +104,7 @@ def test_coincident_walls_go_to_the_lower_priority_as_in_the_reference(opengl, t
 
 
 def test_triangles_crossing_the_camera_plane_and_behind_it(opengl, tmp_path):
-    builder = ModelBuilder.new()
-    builder.box("IfcSlab", "floor", (-20.0, -20.0, -0.3), (40.0, 40.0, 0.3))  # under and behind the camera
-    builder.box("IfcWall", "behind", (-5.0, -6.0, 0.0), (10.0, 0.2, 3.0))
-    model = read_models([builder.write(tmp_path / "floor.ifc")])
-    pose = look_at([0.0, 0.0, 1.5], [0.0, 10.0, 1.0])
-    scene = Scene.from_model(model)
-    gl, reference = opengl.OpenGLRenderer(scene), get_renderer("reference", scene)
-    for camera in CAMERAS + [WIDE_FISHEYE]:
-        a, b = gl.render(camera, pose), reference.render(camera, pose)
-        assert (a.element_index == b.element_index).mean() >= 0.998, camera.model
-        assert model.column("name").index("behind") not in a.visible_px
-        assert a.visible_px[model.column("name").index("floor")] > 0.2 * W * H
+    check_camera_plane_case(tmp_path, opengl.OpenGLRenderer, CAMERAS + [WIDE_FISHEYE])
 
 
 def test_a_column_behind_a_wall_is_hidden_and_its_silhouette_counts_what_shows(opengl, tmp_path):
