@@ -16,9 +16,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from bimlabel_core.cache import digest_of
-from bimlabel_core.coco import annotation_record, category_records, image_record, write_coco
-from bimlabel_core.dataset import assign_splits, dataset_summary, place_image, summary_markdown
-from bimlabel_core.labels import ElementLabel
 
 SPLITS = ("train", "val", "test")
 INPUTS_FILE = "dataset-inputs.json"
@@ -45,6 +42,11 @@ def write_dataset(site: str, observations: list[dict], settings: DatasetSettings
     current = _current_summary(site_out, inputs)
     if current is not None:
         return current
+    # imported here: a rerun with nothing changed (above) needs neither numba nor pycocotools
+    from bimlabel_core.coco import annotation_record, category_records, image_record, write_coco
+    from bimlabel_core.dataset import assign_splits, dataset_summary, place_image, summary_markdown
+    from bimlabel_core.labels import ElementLabel
+
     entries = []
     for manifest in sorted(observations, key=lambda m: m["date"]):
         for folder in manifest["batches"]:

@@ -19,7 +19,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from bimlabel_core.categories import CategoryConfig, read_category_config
 from bimlabel_core.dataset_writer import DatasetSettings
 from bimlabel_core.ifc_model import IngestSettings
-from bimlabel_core.label_batch import LabelJob
+from bimlabel_core.label_job import LabelJob
 from bimlabel_core.schedule import load_schedule, write_schedule_table
 from bimlabel_core.site import COMPUTED, is_url, read_site
 from flows.task_runners import DASK_WORKERS, THREAD_WORKERS, task_runner_for

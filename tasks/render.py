@@ -8,7 +8,7 @@ from pathlib import Path
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from bimlabel_core.label_batch import LabelJob, run_label_job
+from bimlabel_core.label_job import LabelJob
 
 
 @task(cache_policy=NO_CACHE, task_run_name="label-{batch_name}")
@@ -23,6 +23,8 @@ def label_batch(job: LabelJob, batches_dir: str, batch_name: str, fetched: dict 
         records = json.loads((folder / "records.json").read_text())
         cached = True
     else:
+        from bimlabel_core.label_batch import run_label_job  # numba, OpenCV: not needed for a cached batch
+
         records = run_label_job(job, folder)
         cached = False
     failed = records["failed"] + [[n, f"fetch failed: {r}"] for n, r in sorted(failed_fetch.items())]

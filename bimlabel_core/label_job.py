@@ -1,0 +1,80 @@
+"""What one batch of photos is: a LabelJob of paths and small values. It travels to Prefect tasks
+and keys the batch cache, so it lives apart from the labelling code (bimlabel_core.label_batch) and
+its heavy imports: a rerun that finds every batch cached never loads them."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from bimlabel_core.cache import digest_of, file_digest
+from bimlabel_core.poses import read_camera_table
+from bimlabel_core.render.base import DEFAULT_AMODAL_MARGIN, TIE_TOLERANCE_M
+
+
+@dataclass(frozen=True)
+class LabelJob:
+    """One batch: which photos, from which model, poses and element states, with which settings."""
+
+    model_folder: str
+    """Cached model folder (cache.model_cache_folder): its name is a hash of the IFC files."""
+    states_path: str
+    """Parquet with per-element `exists` and `labelled`, rows in element order."""
+    cameras_path: str
+    """Camera table (poses.write_camera_table) of the observation, in the BIM frame."""
+    image_names: tuple[str, ...]
+    images_dir: str
+    observation_date: str
+    site: str
+    categories: tuple[str, ...]
+    """Label categories in id order (COCO id = position + 1)."""
+    backend: str = "numba"
+    min_visible_px: int = 100
+    min_visib_fract: float = 0.0
+    amodal_margin: float = DEFAULT_AMODAL_MARGIN
+    tie_tolerance_m: float = TIE_TOLERANCE_M
+    prefer: tuple[str, ...] = ()
+    """IFC files whose elements win depth ties first (render.file_priority)."""
+    overlay_names: tuple[str, ...] = ()
+    """Photos of this batch that also get an overlay JPEG (the only ones decoded, with crops)."""
+    crops: bool = False
+    """Write a classification crop per label (decodes every photo)."""
+    crop_margin: float = 0.1
+
+    def cache_key(self) -> str:
+        """Hash of everything the output depends on (file contents, not their paths or mtimes)."""
+        fields = asdict(self)
+        for name in ("states_path", "cameras_path", "images_dir", "model_folder"):
+            fields.pop(name)
+        return digest_of({
+            "fields": fields, "model": Path(self.model_folder).name,
+            "states": file_digest([self.states_path]), "cameras": self._camera_rows(),
+        })
+
+    def _camera_rows(self) -> list:
+        wanted = set(self.image_names)
+        return [row for name, row in _camera_rows_by_name(self.cameras_path).items() if name in wanted]
+
+
+_CAMERA_ROWS: dict[tuple, dict[str, list]] = {}
+
+
+def _camera_rows_by_name(cameras_path: str) -> dict[str, list]:
+    """Every photo's camera row of a camera table, read once per process for all the batches of an
+    observation (keyed by the file's identity, so a rewritten table is read again)."""
+    stat = Path(cameras_path).stat()
+    key = (str(cameras_path), stat.st_mtime_ns, stat.st_size, stat.st_ino)
+    with _LOCK:
+        rows = _CAMERA_ROWS.get(key)
+    if rows is None:
+        rows = {p.name: [p.name, p.camera.model, p.camera.width, p.camera.height, p.camera.params.tolist(),
+                         p.cam_from_world.tolist()] for p in read_camera_table(cameras_path)}
+        with _LOCK:
+            if len(_CAMERA_ROWS) >= 8:
+                _CAMERA_ROWS.pop(next(iter(_CAMERA_ROWS)))
+            _CAMERA_ROWS[key] = rows
+    return rows
+
+
+_LOCK = threading.Lock()
