@@ -22,6 +22,8 @@ import time
 import urllib.request
 from pathlib import Path
 
+from flows import local_database
+
 DEFAULT_PORT = 4200
 START_TIMEOUT_S = 90.0
 """How long a server may take to answer its health check (a first start migrates a new database)."""
@@ -58,11 +60,13 @@ def running_server() -> str | None:
     return None
 
 
-def _launch(port: int, temporary: bool, log) -> subprocess.Popen:
-    """uvicorn serving flows.prefect_app on 127.0.0.1:port. The background server gets a session of
-    its own (it outlives the command that started it); a temporary one stays in the run's process
-    group and, on Linux, is sent SIGTERM by the kernel when the run dies, even by SIGKILL."""
-    env = {**os.environ, "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "PREFECT__SERVER_FINAL": "1"}
+def _launch(port: int, temporary: bool, log, settings: dict[str, str] | None = None) -> subprocess.Popen:
+    """uvicorn serving flows.prefect_app on 127.0.0.1:port, with `settings` added to its environment.
+    The background server gets a session of its own (it outlives the command that started it); a
+    temporary one stays in the run's process group and, on Linux, is sent SIGTERM by the kernel when
+    the run dies, even by SIGKILL."""
+    env = {**os.environ, "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "PREFECT__SERVER_FINAL": "1",
+           **(settings or {})}
     env.pop("PREFECT_API_URL", None)
     if temporary:  # what Prefect's ephemeral server sets: no UI, only the services a run needs
         env.update({"PREFECT_UI_ENABLED": "0", "PREFECT__SERVER_EPHEMERAL": "1"})
@@ -104,6 +108,7 @@ def start(port: int = DEFAULT_PORT, timeout_s: float = START_TIMEOUT_S) -> str:
         process = _launch(port, temporary=False, log=log)
     url = f"http://127.0.0.1:{port}/api"
     _wait_healthy(process, url, log_path, timeout_s)
+    local_database.record_started()
     path.write_text(json.dumps({"pid": process.pid, "url": url}))
     return url
 
@@ -122,20 +127,26 @@ def stop() -> bool:
 
 
 class TemporaryServer:
-    """A Prefect server for one run: launched at once, waited for in `url()`, stopped in `stop()`."""
+    """A Prefect server for one run: launched at once, waited for in `url()`, stopped in `stop()`.
+    It skips migrating the database and registering block types when an earlier server of this
+    Prefect version already did both (flows.local_database)."""
 
     def __init__(self) -> None:
-        home = Path(os.environ.get("PREFECT_HOME") or Path.home() / ".prefect")
+        home = local_database.prefect_home()
         home.mkdir(parents=True, exist_ok=True)
         self.log_path = home / "bimlabel-run-server.log"
         self.port = _free_port()
         self.api_url = f"http://127.0.0.1:{self.port}/api"
+        self.full_start = not (settings := local_database.start_settings())
         with open(self.log_path, "wb") as log:
-            self.process = _launch(self.port, temporary=True, log=log)
+            self.process = _launch(self.port, temporary=True, log=log, settings=settings)
 
     def url(self, timeout_s: float = START_TIMEOUT_S) -> str:
         """The API URL once the server answers (ValueError when it does not)."""
         _wait_healthy(self.process, self.api_url, self.log_path, timeout_s)
+        if self.full_start:
+            local_database.record_started()
+            self.full_start = False
         return self.api_url
 
     def stop(self) -> None:

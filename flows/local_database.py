@@ -1,0 +1,95 @@
+"""Whether the local Prefect database needs the work a server does at start: migrating it and
+registering block types.
+
+Prefect's server migrates its database and registers every installed block type each time it starts,
+even when nothing changed; for a run's temporary server that is about 0.6 s of its start (alembic,
+and importing every Prefect collection installed, prefect-dask's distributed among them). A server
+that did that work leaves a note here: which revision this Prefect version brought the database to.
+The next temporary server skips both steps only while the note holds: the same Prefect version, the
+database at that revision, block types present. Anything else (another database in the environment or
+a profile, a new Prefect, a reset or deleted database) and Prefect does its full start.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sqlite3
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+
+NOTE = "bimlabel-database.json"
+SKIP_START_WORK = {
+    "PREFECT_SERVER_DATABASE_MIGRATE_ON_START": "false",
+    "PREFECT_SERVER_REGISTER_BLOCKS_ON_START": "false",
+    "PREFECT_SERVER_MEMOIZE_BLOCK_AUTO_REGISTRATION": "false",  # else it imports the collections anyway
+}
+
+
+def prefect_home() -> Path:
+    return Path(os.environ.get("PREFECT_HOME") or Path.home() / ".prefect").expanduser()
+
+
+def default_database() -> Path | None:
+    """Prefect's default SQLite file when this environment uses it; None when a database URL may come
+    from the environment or a profile (left to Prefect)."""
+    if any(key.startswith(("PREFECT_API_DATABASE", "PREFECT_SERVER_DATABASE")) for key in os.environ):
+        return None
+    if "PREFECT_PROFILES_PATH" in os.environ:
+        return None
+    home = prefect_home()
+    profiles = home / "profiles.toml"
+    if profiles.is_file() and "DATABASE" in profiles.read_text(errors="replace").upper():
+        return None
+    return home / "prefect.db"
+
+
+def start_settings() -> dict[str, str]:
+    """Environment for a temporary server: SKIP_START_WORK when the note holds, else nothing."""
+    database = default_database()
+    if database is None or not database.is_file():
+        return {}
+    try:
+        note = json.loads((prefect_home() / NOTE).read_text())
+    except (OSError, ValueError):
+        return {}
+    state = _state(database)
+    current = state is not None and state[1] > 0 and note == {
+        "database": str(database), "prefect": _prefect_version(), "revision": state[0]}
+    return dict(SKIP_START_WORK) if current else {}
+
+
+def record_started() -> None:
+    """After a server that did its full start answered: note the database's revision."""
+    database = default_database()
+    state = _state(database) if database is not None and database.is_file() else None
+    if state is None:
+        return
+    note = {"database": str(database), "prefect": _prefect_version(), "revision": state[0]}
+    path = prefect_home() / NOTE
+    tmp = path.with_name(f".{NOTE}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(note, sort_keys=True))
+    tmp.replace(path)
+
+
+def forget() -> None:
+    """Drop the note (the next temporary server does its full start)."""
+    (prefect_home() / NOTE).unlink(missing_ok=True)
+
+
+def _state(database: Path) -> tuple[str, int] | None:
+    """(alembic revision, number of block types) of the database, None when it cannot be read."""
+    try:
+        with sqlite3.connect(f"{database.as_uri()}?mode=ro", uri=True, timeout=1.0) as connection:
+            (revision,) = connection.execute("SELECT version_num FROM alembic_version").fetchone()
+            (block_types,) = connection.execute("SELECT count(*) FROM block_type").fetchone()
+        return str(revision), int(block_types)
+    except (sqlite3.Error, TypeError, ValueError):
+        return None
+
+
+def _prefect_version() -> str:
+    try:
+        return version("prefect")
+    except PackageNotFoundError:
+        return "unknown"
