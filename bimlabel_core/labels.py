@@ -53,7 +53,7 @@ class ElementLabel:
 
 # --- one pass over the buffer -------------------------------------------------------------------------
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _scan_runs(element_index):
     """Runs of equal non-negative values in column-major order: (element, start, end) linear positions
     (end exclusive). Runs cross column boundaries exactly as COCO's flattened mask does."""
@@ -76,7 +76,7 @@ def _scan_runs(element_index):
     return elem[:n], start[:n], end[:n]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _scan_strip(element_index, tile, x0, x1, cur, run_start, elem, start, end, n):
     # A column at a time strides through memory; copying the strip row by row (one cache line a row)
     # into a column-major tile keeps both the reads and the scan sequential (about 4x faster).
@@ -96,14 +96,14 @@ def _scan_strip(element_index, tile, x0, x1, cur, run_start, elem, start, end, n
     return cur, run_start, n
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _grown(array, n, cap):
     out = np.empty(cap, array.dtype)
     out[:n] = array[:n]
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _leb128(x, out, p):
     """pycocotools rleToString for one (delta) count: 5 bits a char, bit 0x20 = more, +48."""
     more = True
@@ -121,7 +121,7 @@ def _leb128(x, out, p):
     return p
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _encode_groups(slot, start, end, n_slots, h, w):
     """Group runs by slot (counting sort, stable so runs stay in scan order) and write, per slot, its
     area, box and compressed counts. Returns (area, bbox (n, 4), text, text_start, text_end)."""
@@ -226,7 +226,7 @@ def extract_labels(element_index: IndexBuffer) -> dict[int, ElementLabel]:
 
 # --- decoding an element's RLE over its box only ---------------------------------------------------
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _counts_from_string(s):
     """pycocotools rleFrString: compressed counts (uint8 codes) -> uncompressed counts."""
     counts = np.empty(s.size, np.int64)
@@ -251,7 +251,7 @@ def _counts_from_string(s):
     return counts[:m]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _fill_box(counts, h, x0, y0, box_w, box_h):
     """The RLE's foreground inside the box [x0, x0 + box_w) x [y0, y0 + box_h) as a (box_h, box_w)
     uint8 array (C order, ready for OpenCV)."""
@@ -309,7 +309,7 @@ def _as_box(obj: ElementLabel | RleDict | npt.NDArray[np.bool_]) -> tuple[npt.ND
 
 # --- polygons --------------------------------------------------------------------------------------
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _column_extents(counts, h, x0, box_w):
     """Per column of the box: first row and one past the last row of the foreground (top = h when the
     column is empty), straight from the runs, without decoding the mask."""

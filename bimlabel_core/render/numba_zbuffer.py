@@ -206,7 +206,9 @@ class NumbaRenderer:
         # one slot more, read for index -1 (empty pixel: priority never compared since depth is inf)
         self.priority = np.append(scene.priorities(), np.int32(0)).astype(np.int32)
         self.face_cull, self.element_box = closed_solids(self.vertices, self.faces, self.face_element)
-        self.bands = max(1, numba.get_num_threads()) * 4
+        # many more bands than threads: the work of a view is far from even over its rows (one near
+        # element can hold most of it), and numba hands out loop iterations in equal static chunks
+        self.bands = max(1, numba.get_num_threads()) * 16
 
     def _image_grid(self, camera: Camera) -> np.ndarray | None:
         if camera.is_pinhole:
