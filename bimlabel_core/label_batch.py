@@ -18,9 +18,8 @@ from bimlabel_core.cache import file_digest, read_cached_model, write_atomically
 from bimlabel_core.coco import LabelFilter
 from bimlabel_core.dataset import write_crops, write_instance_png, write_overlay_jpg, write_semantic_png
 from bimlabel_core.image_header import image_size, read_photo
-from bimlabel_core.label_job import LabelJob
+from bimlabel_core.label_job import LabelJob, posed_images_by_name
 from bimlabel_core.labels import extract_labels
-from bimlabel_core.poses import read_camera_table
 from bimlabel_core.render.base import Scene, file_priority, get_renderer
 
 UNLABELLED_SEMANTIC = 255
@@ -74,7 +73,7 @@ def run_label_job(job: LabelJob, out_folder: Path) -> dict:
     if len(exists) != model.num_elements:
         raise ValueError(f"{job.states_path}: {len(exists)} element states for {model.num_elements} elements")
     renderer = _renderer(job, model, exists)
-    poses = {p.name: p for p in read_camera_table(job.cameras_path)}
+    poses = posed_images_by_name(job.cameras_path)
     category_of = model.column("category")
     category_id = np.array([job.categories.index(c) + 1 if c in job.categories else 0 for c in category_of],
                            np.int64)

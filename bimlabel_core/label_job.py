@@ -57,24 +57,35 @@ class LabelJob:
         return [row for name, row in _camera_rows_by_name(self.cameras_path).items() if name in wanted]
 
 
-_CAMERA_ROWS: dict[tuple, dict[str, list]] = {}
+_CAMERA_TABLES: dict[tuple, tuple[dict, dict[str, list]]] = {}
+
+
+def posed_images_by_name(cameras_path: str) -> dict:
+    """Every photo's PosedImage of a camera table, read once per process for all the batches of an
+    observation (keyed by the file's identity, so a rewritten table is read again)."""
+    return _camera_table(cameras_path)[0]
 
 
 def _camera_rows_by_name(cameras_path: str) -> dict[str, list]:
-    """Every photo's camera row of a camera table, read once per process for all the batches of an
-    observation (keyed by the file's identity, so a rewritten table is read again)."""
+    """The rows of posed_images_by_name as plain values (what a batch's cache key holds)."""
+    return _camera_table(cameras_path)[1]
+
+
+def _camera_table(cameras_path: str) -> tuple[dict, dict[str, list]]:
     stat = Path(cameras_path).stat()
     key = (str(cameras_path), stat.st_mtime_ns, stat.st_size, stat.st_ino)
     with _LOCK:
-        rows = _CAMERA_ROWS.get(key)
-    if rows is None:
-        rows = {p.name: [p.name, p.camera.model, p.camera.width, p.camera.height, p.camera.params.tolist(),
-                         p.cam_from_world.tolist()] for p in read_camera_table(cameras_path)}
+        table = _CAMERA_TABLES.get(key)
+    if table is None:
+        posed = {p.name: p for p in read_camera_table(cameras_path)}
+        rows = {name: [p.name, p.camera.model, p.camera.width, p.camera.height, p.camera.params.tolist(),
+                       p.cam_from_world.tolist()] for name, p in posed.items()}
+        table = posed, rows
         with _LOCK:
-            if len(_CAMERA_ROWS) >= 8:
-                _CAMERA_ROWS.pop(next(iter(_CAMERA_ROWS)))
-            _CAMERA_ROWS[key] = rows
-    return rows
+            if len(_CAMERA_TABLES) >= 8:
+                _CAMERA_TABLES.pop(next(iter(_CAMERA_TABLES)))
+            _CAMERA_TABLES[key] = table
+    return table
 
 
 _LOCK = threading.Lock()
