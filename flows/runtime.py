@@ -40,6 +40,7 @@ def start_prefect(quiet: bool = False) -> Callable[[], None]:
             temporary = server.TemporaryServer()
             atexit.register(temporary.stop)  # registered before Prefect's exit hooks, so it runs after them
             os.environ["PREFECT_API_URL"] = temporary.api_url  # read by Prefect's settings at its import
+        os.environ.setdefault("PREFECT_API_SSL_CERT_FILE", str(_plain_http_ca_bundle()))
 
     def ready() -> None:
         import flows.label_site  # noqa: F401
@@ -48,6 +49,25 @@ def start_prefect(quiet: bool = False) -> Callable[[], None]:
             temporary.url()  # waits until it answers
 
     return ready
+
+
+def _plain_http_ca_bundle() -> Path:
+    """A CA bundle of one certificate for Prefect's clients of a server bimlabel started: its API is
+    plain HTTP on loopback, so no certificate is ever checked, yet every client Prefect makes loads
+    its whole CA bundle (certifi's 140 certificates, about 30 ms a client, 4 clients in a short run)."""
+    import certifi
+
+    from flows.local_database import prefect_home
+
+    path = prefect_home() / "bimlabel-plain-http-ca.pem"
+    if not path.is_file():
+        text = Path(certifi.where()).read_text()
+        end = "-----END CERTIFICATE-----"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(text[:text.index(end) + len(end)] + "\n")
+        tmp.replace(path)
+    return path
 
 
 def dry_run(site, dates: list[str] | None) -> str:

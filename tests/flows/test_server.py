@@ -24,11 +24,19 @@ def test_a_started_server_is_found_used_and_stopped(tmp_path, monkeypatch):
         from flows.runtime import configure_prefect
 
         monkeypatch.delenv("PREFECT_API_URL", raising=False)
+        monkeypatch.delenv("PREFECT_API_SSL_CERT_FILE", raising=False)
         configure_prefect()
         import os
 
         assert os.environ["PREFECT_API_URL"] == url
+        # plain HTTP on loopback: Prefect's clients load a one-certificate bundle, not certifi's
+        bundle = open(os.environ["PREFECT_API_SSL_CERT_FILE"]).read()
+        assert bundle.count("BEGIN CERTIFICATE") == 1
+        import ssl
+
+        ssl.create_default_context(cafile=os.environ["PREFECT_API_SSL_CERT_FILE"])  # a valid bundle
         monkeypatch.delenv("PREFECT_API_URL")
+        monkeypatch.delenv("PREFECT_API_SSL_CERT_FILE")
     finally:
         assert server.stop()
     assert not server.state_file().exists()
@@ -79,3 +87,14 @@ def test_a_runs_temporary_server_ends_with_the_run(tmp_path, ending):
         assert _gone(child) and not server._healthy(url)
     finally:
         run.kill()
+
+
+def test_a_users_own_api_keeps_its_tls_settings(monkeypatch):
+    """Only for a server bimlabel started (plain HTTP on loopback) is Prefect's CA bundle replaced."""
+    from flows.runtime import start_prefect
+
+    monkeypatch.setenv("PREFECT_API_URL", "https://prefect.example.invalid/api")
+    monkeypatch.delenv("PREFECT_API_SSL_CERT_FILE", raising=False)
+    start_prefect(quiet=True)
+    assert "PREFECT_API_SSL_CERT_FILE" not in os.environ
+    assert os.environ["PREFECT_API_URL"] == "https://prefect.example.invalid/api"
