@@ -129,6 +129,8 @@ def list_images(url: str, storage_options: Mapping[str, Any] | None = None, retr
     def find(fs: Any) -> dict[str, dict[str, Any]]:
         if fs.info(connector.root)["type"] != "directory":  # find() would return {} for a missing folder
             raise NotADirectoryError(errno.ENOTDIR, "not a folder", connector.root)
+        if connector.protocol == "smb":
+            return _smb_find(fs, connector.root)
         return fs.find(connector.root, detail=True)
 
     try:
@@ -143,6 +145,26 @@ def list_images(url: str, storage_options: Mapping[str, Any] | None = None, retr
         if name.lower().endswith(IMAGE_SUFFIXES) and not any(p.startswith(".") for p in name.split("/")):
             files.append(RemoteFile(name, int(info["size"])))
     return sorted(files, key=lambda f: f.name)
+
+
+def _smb_find(fs: Any, root: str) -> dict[str, dict[str, Any]]:
+    """fs.find(root, detail=True) for an fsspec SMB filesystem, from the directory listings alone.
+    fsspec's SMB `ls` asks the server for each entry's details one at a time (4 ms each here: 5 s
+    for 1,300 photos); a directory query already returns every entry's size and type."""
+    import smbclient
+    from fsspec.implementations.smb import _as_unc_path
+
+    found: dict[str, dict[str, Any]] = {}
+    folders = [root.rstrip("/")]
+    while folders:
+        folder = folders.pop()
+        for entry in smbclient.scandir(_as_unc_path(fs.host, folder), port=fs._port):
+            path = f"{folder}/{entry.name}"
+            if entry.is_dir():
+                folders.append(path)
+            else:
+                found[path] = {"name": path, "type": "file", "size": entry.smb_info.end_of_file}
+    return found
 
 
 def iter_fetch(files: Iterable[RemoteFile], url: str, dest_dir: str | os.PathLike[str],

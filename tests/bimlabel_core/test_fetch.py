@@ -196,6 +196,28 @@ def test_photos_are_fetched_over_smb_and_a_rerun_fetches_nothing(smb_server, smb
     assert _password_leaks(smb_server.password, caplog, tmp_path / "dest") == []
 
 
+def test_an_smb_listing_equals_the_local_listing_of_the_same_folder(smb_server, smb_photos, monkeypatch):
+    """SMB folders are listed from directory queries alone (not one request per file): the same names
+    and sizes as listing the share's folder on disk, nested folders in, hidden ones and non-photos out."""
+    url, photos = smb_photos
+    folder = smb_server.root / url.rstrip("/").rsplit("/", 1)[1]
+    (folder / "a" / "b").mkdir(parents=True)
+    (folder / "a" / "b" / "deep.jpeg").write_bytes(b"d" * 1234)
+    (folder / ".cache").mkdir()
+    (folder / ".cache" / "thumb.jpg").write_bytes(b"t")
+    (folder / "notes.txt").write_text("not a photo")
+    (folder / "empty").mkdir()
+    from fsspec.implementations.smb import SMBFileSystem
+
+    asked = []
+    info = SMBFileSystem.info
+    monkeypatch.setattr(SMBFileSystem, "info", lambda fs, path, **kw: asked.append(path) or info(fs, path, **kw))
+    listed = list_images(url, smb_server.storage_options())
+    assert len(asked) == 1  # the folder itself; no request per entry
+    assert listed == list_images(str(folder))
+    assert {f.name: f.size for f in listed} == {**{n: len(d) for n, d in photos.items()}, "a/b/deep.jpeg": 1234}
+
+
 def test_the_site_file_storage_section_reaches_the_smb_server(smb_server, smb_photos, tmp_path, monkeypatch):
     url, photos = smb_photos
     site = _site_for(tmp_path, url + "/", username=smb_server.username)
