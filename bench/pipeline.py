@@ -145,7 +145,7 @@ def bench_pipeline(quick: bool = False, batch_sizes: tuple[int, ...] | None = No
                                                    1300)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    return write_result("pipeline", result)
+    return write_result("pipeline_quick" if quick else "pipeline", result)  # the full run is kept apart
 
 
 def _run_env(password: str, prefect_home: Path) -> dict:
