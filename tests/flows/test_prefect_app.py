@@ -2,6 +2,10 @@
 
 import pytest
 
+# importing Prefect's server in this process imports FastAPI's telemetry, which imports a deprecated
+# opentelemetry module (not ours to fix)
+pytestmark = pytest.mark.filterwarnings("ignore:The opentelemetry._logs module is deprecated:DeprecationWarning")
+
 
 @pytest.fixture()
 def prefect_server(monkeypatch):
