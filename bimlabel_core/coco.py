@@ -11,10 +11,8 @@ key (Detectron2 reads it as a crowd flag).
 from __future__ import annotations
 
 import json
-import os
 import re
-import secrets
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -23,6 +21,7 @@ import numpy as np
 import numpy.typing as npt
 from pycocotools import mask as mask_utils
 
+from bimlabel_core.atomic_files import write_bytes_atomically
 from bimlabel_core.labels import ElementLabel, RleDict, convex_hull, extract_labels, polygons
 
 SegmentationFormat = Literal["rle", "polygon"]
@@ -231,28 +230,3 @@ def write_coco(path: str | Path, images: list[dict], annotations: list[dict], ca
 def read_coco(path: str | Path) -> dict[str, Any]:
     with open(path, encoding="utf-8") as fh:
         return json.load(fh)
-
-
-# --- atomic files -----------------------------------------------------------------------------------
-
-def write_bytes_atomically(path: str | Path, data: bytes) -> Path:
-    """Write data to a temporary file beside path, fsync it, then os.replace: a reader sees the old file
-    or the new one, never a part."""
-    return write_file_atomically(path, lambda tmp: tmp.write_bytes(data))
-
-
-def write_file_atomically(path: str | Path, writer: Callable[[Path], Any]) -> Path:
-    """Run writer(temporary path in the same folder), then rename it to path (same file system, so the
-    rename is atomic). The temporary name keeps path's suffix so format-by-extension writers work."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{secrets.token_hex(6)}.tmp{path.suffix}")
-    try:
-        writer(tmp)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path

@@ -21,7 +21,7 @@ import numba
 import numpy as np
 import numpy.typing as npt
 
-from bimlabel_core.coco import write_bytes_atomically
+from bimlabel_core.atomic_files import write_bytes_atomically
 from bimlabel_core.labels import ElementLabel, IndexBuffer, decode_box
 
 SPLITS = ("train", "val", "test")

@@ -1,7 +1,7 @@
 """The validation's outputs: `bimlabel validate`'s text, and the report folder (json, markdown, histogram,
 outlines of the worst labels on their photos as in Braun & Borrmann's Figure 12).
 
-Every file is written under a temporary name and renamed into place (``coco.write_bytes_atomically``).
+Every file is written under a temporary name and renamed into place (``atomic_files.write_bytes_atomically``).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from bimlabel_core.coco import write_bytes_atomically
+from bimlabel_core.atomic_files import write_bytes_atomically
 from bimlabel_core.validate import (
     LabelRow,
     ValidationResult,

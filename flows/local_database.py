@@ -18,6 +18,8 @@ import sqlite3
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
+from bimlabel_core.atomic_files import write_bytes_atomically
+
 NOTE = "bimlabel-database.json"
 SKIP_START_WORK = {
     "PREFECT_SERVER_DATABASE_MIGRATE_ON_START": "false",
@@ -66,10 +68,7 @@ def record_started() -> None:
     if state is None:
         return
     note = {"database": str(database), "prefect": _prefect_version(), "revision": state[0]}
-    path = prefect_home() / NOTE
-    tmp = path.with_name(f".{NOTE}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(note, sort_keys=True))
-    tmp.replace(path)
+    write_bytes_atomically(prefect_home() / NOTE, json.dumps(note, sort_keys=True).encode())
 
 
 def forget() -> None:

@@ -57,16 +57,14 @@ def _plain_http_ca_bundle() -> Path:
     its whole CA bundle (certifi's 140 certificates, about 30 ms a client, 4 clients in a short run)."""
     import certifi
 
+    from bimlabel_core.atomic_files import write_bytes_atomically
     from flows.local_database import prefect_home
 
     path = prefect_home() / "bimlabel-plain-http-ca.pem"
     if not path.is_file():
         text = Path(certifi.where()).read_text()
         end = "-----END CERTIFICATE-----"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(text[:text.index(end) + len(end)] + "\n")
-        tmp.replace(path)
+        write_bytes_atomically(path, (text[:text.index(end) + len(end)] + "\n").encode())
     return path
 
 

@@ -174,16 +174,3 @@ def test_write_coco_rejects_dangling_references_repeated_ids_nan_and_ignore(tmp_
         with pytest.raises(ValueError):
             coco.write_coco(tmp_path / "bad.json", bad_images, bad_anns, categories)
     assert not list(tmp_path.iterdir())
-
-
-def test_an_atomic_write_that_fails_leaves_the_old_file(tmp_path):
-    path = coco.write_bytes_atomically(tmp_path / "x.json", b"old")
-
-    def failing(tmp):
-        tmp.write_bytes(b"partial")
-        raise RuntimeError("disk full")
-
-    with pytest.raises(RuntimeError):
-        coco.write_file_atomically(path, failing)
-    assert path.read_bytes() == b"old"
-    assert [p.name for p in tmp_path.iterdir()] == ["x.json"]
