@@ -15,6 +15,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from bimlabel_core.ifc_model import BimModel, IngestSettings, read_models
+from bimlabel_core.parquet_tables import read_parquet
 
 CACHE_VERSION = "1"
 """Bump when a cached format or the computation behind it changes."""
@@ -86,10 +87,10 @@ def write_cached_model(model: BimModel, folder: Path) -> None:
 
 def read_cached_model(folder: Path) -> BimModel:
     meta = json.loads((folder / "meta.json").read_text())
-    vertices = pq.read_table(folder / "vertices.parquet")
-    faces = pq.read_table(folder / "faces.parquet")
+    vertices = read_parquet(folder / "vertices.parquet")
+    faces = read_parquet(folder / "faces.parquet")
     return BimModel(
-        elements=pq.read_table(folder / "elements.parquet"),
+        elements=read_parquet(folder / "elements.parquet"),
         vertices_m=np.stack([vertices.column(a).to_numpy() for a in "xyz"], axis=1).astype(np.float32),
         faces=np.stack([faces.column(c).to_numpy() for c in "abc"], axis=1).astype(np.int32),
         face_element=faces.column("element").to_numpy().astype(np.int32),

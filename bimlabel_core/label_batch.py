@@ -12,7 +12,6 @@ import threading
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from bimlabel_core.cache import file_digest, read_cached_model, write_atomically
 from bimlabel_core.coco import LabelFilter
@@ -20,6 +19,7 @@ from bimlabel_core.dataset import write_crops, write_instance_png, write_overlay
 from bimlabel_core.image_header import image_size, read_photo
 from bimlabel_core.label_job import LabelJob, posed_images_by_name
 from bimlabel_core.labels import extract_labels
+from bimlabel_core.parquet_tables import read_parquet
 from bimlabel_core.render.base import Scene, file_priority, get_renderer
 
 UNLABELLED_SEMANTIC = 255
@@ -67,7 +67,7 @@ def _renderer(job: LabelJob, model, exists: np.ndarray, reversed_ties: bool = Fa
 def run_label_job(job: LabelJob, out_folder: Path) -> dict:
     """Label the photos of `job` into out_folder (atomically); returns its records.json content."""
     model = _model(job.model_folder)
-    states = pq.read_table(job.states_path)
+    states = read_parquet(job.states_path)
     exists = np.asarray(states.column("exists").to_numpy(zero_copy_only=False), bool)
     labelled = np.asarray(states.column("labelled").to_numpy(zero_copy_only=False), bool)
     if len(exists) != model.num_elements:
@@ -144,7 +144,7 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
     ties = []
     if name in job.overlay_names:  # the sample photos also list the pixels a depth tie decided
         model = _model(job.model_folder)
-        states = pq.read_table(job.states_path)
+        states = read_parquet(job.states_path)
         exists = np.asarray(states.column("exists").to_numpy(zero_copy_only=False), bool)
         with _RENDER_SLOT:
             other = _renderer(job, model, exists, reversed_ties=True).render(pose.camera, pose.cam_from_world)

@@ -7,8 +7,14 @@ from pathlib import Path
 
 import numpy as np
 
-from bimlabel_core.poses import PoseSet, camera_table, load_reconstruction, write_camera_table
+from bimlabel_core.atomic_files import write_bytes_atomically
+from bimlabel_core.cache import file_digest
+from bimlabel_core.parquet_tables import read_parquet
+from bimlabel_core.poses import PoseSet, camera_table, load_reconstruction, reconstruction_files, write_camera_table
 from bimlabel_core.registration import Registration, registration_from_spec
+
+POSES_VERSION = "1"
+"""Bump when the same inputs would give other poses or another registration."""
 
 
 def register_reconstruction(reconstruction_dir: str | Path, spec, base_dir: str | Path,
@@ -48,7 +54,44 @@ def write_observation_cameras(poses: PoseSet, registration: Registration, folder
     folder.mkdir(parents=True, exist_ok=True)
     path = write_camera_table(camera_table(poses), folder / "cameras.parquet")
     text = json.dumps(registration_report(poses, registration), indent=1, sort_keys=True)
-    tmp = folder / ".registration.json.tmp"
-    tmp.write_text(text + "\n")
-    tmp.replace(folder / "registration.json")
+    write_bytes_atomically(folder / "registration.json", (text + "\n").encode())
     return path
+
+
+def observation_inputs_digest(reconstruction_dir: str | Path, spec, base_dir: str | Path,
+                              ifc_path: str | Path | None = None) -> str:
+    """SHA-256 over what an observation's poses depend on: the model files pycolmap reads, the
+    registration spec, and the control point file or the IFC model that the spec names."""
+    files = reconstruction_files(reconstruction_dir)
+    if isinstance(spec, dict) and isinstance(spec.get("gcp"), str):
+        files.append(Path(base_dir) / spec["gcp"])
+    if isinstance(spec, dict) and spec.get("ifc_map_conversion") and ifc_path is not None:
+        files.append(Path(ifc_path))
+    present = [f for f in files if f.is_file()]  # a missing one fails in the registration, by name
+    extra = json.dumps({"spec": spec, "missing": [str(f) for f in files if f not in present],
+                        "version": POSES_VERSION}, sort_keys=True, default=str)
+    return file_digest(present, extra)
+
+
+def observation_cameras(reconstruction_dir: str | Path, spec, base_dir: str | Path, ifc_path: str | Path | None,
+                        folder: str | Path) -> dict:
+    """The observation's cameras.parquet and registration.json in folder, computed once per inputs.
+
+    A rerun whose inputs hash as before reads the summary back instead of reading the reconstruction
+    again. Returns ``cameras`` (the table's path), ``images`` (posed image names, table order),
+    ``skipped`` ([name, reason] pairs) and ``method`` (of the registration).
+    """
+    folder = Path(folder)
+    digest = observation_inputs_digest(reconstruction_dir, spec, base_dir, ifc_path)
+    cameras, report, key = folder / "cameras.parquet", folder / "registration.json", folder / "cameras.digest"
+    if key.is_file() and key.read_text().strip() == digest and cameras.is_file() and report.is_file():
+        summary = json.loads(report.read_text())
+        names = read_parquet(cameras, columns=["image_name"]).column("image_name").to_pylist()
+        return {"cameras": str(cameras), "images": names, "skipped": summary["skipped"],
+                "method": summary["method"]}
+    key.unlink(missing_ok=True)  # the outputs below are of new inputs until the digest says so
+    poses, registration = register_reconstruction(reconstruction_dir, spec, base_dir, ifc_path)
+    path = write_observation_cameras(poses, registration, folder)
+    write_bytes_atomically(key, (digest + "\n").encode())
+    return {"cameras": str(path), "images": [p.name for p in poses.images],
+            "skipped": [list(s) for s in poses.skipped], "method": registration.method}

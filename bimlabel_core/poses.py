@@ -22,6 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from bimlabel_core.camera_models import Camera
+from bimlabel_core.parquet_tables import read_parquet
 from bimlabel_core.registration import decompose_similarity, transform_points
 
 MatrixType = npt.NDArray[np.float64]
@@ -190,6 +191,20 @@ def _model_format(path: Path) -> str:
             hint = "" if (path / "cameras.bin").is_file() else f" (nor {stem}.bin)"
             raise ValueError(f"{path}: reconstruction folder has no {stem}.{suffix}{hint}")
     return suffix
+
+
+def reconstruction_files(path: str | PathLike[str]) -> list[Path]:
+    """The files of the COLMAP model in path that pycolmap reads (rigs and frames when present).
+
+    Raises
+    ------
+    ValueError
+        When the folder or one of cameras/images/points3D is missing.
+    """
+    path = Path(path)
+    suffix = _model_format(path)
+    return [path / f"{stem}.{suffix}" for stem in (*MODEL_FILES, "rigs", "frames")
+            if (path / f"{stem}.{suffix}").is_file()]
 
 
 def load_reconstruction(path: str | PathLike[str]) -> PoseSet:
@@ -361,7 +376,7 @@ def read_camera_table(path: str | PathLike[str]) -> tuple[ImagePose, ...]:
     """
     path = Path(path)
     try:
-        table = pq.read_table(path)
+        table = read_parquet(path)
     except (OSError, pa.ArrowException) as error:
         raise ValueError(f"{path}: cannot read camera table: {error}") from error
     missing = [name for name in CAMERA_TABLE_SCHEMA.names if name not in table.column_names]

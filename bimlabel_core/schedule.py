@@ -493,9 +493,9 @@ def write_schedule_table(schedule: Schedule, path: str | os.PathLike) -> Path:
 
 
 def read_schedule_table(path: str | os.PathLike) -> Schedule:
-    import pyarrow.parquet as pq
+    from bimlabel_core.parquet_tables import read_parquet
 
-    table = pq.read_table(path)
+    table = read_parquet(path)
     tasks: dict[str, list[Task]] = {}
     for gid, start, finish, name, temporary in zip(*(table.column(c).to_pylist() for c in
                                                      ("global_id", "start", "finish", "name", "temporary")),

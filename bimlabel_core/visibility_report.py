@@ -12,14 +12,15 @@ from __future__ import annotations
 import csv
 import io
 import os
-import tempfile
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
+
+from bimlabel_core.atomic_files import write_bytes_atomically, write_file_atomically
 
 VERDICTS = ("detected", "explained", "suspicious")
 COLOURS_BGR = {"detected": (80, 160, 40), "explained": (160, 160, 160), "suspicious": (40, 40, 210)}
@@ -174,7 +175,6 @@ def write_visibility_summary(reports: Sequence[VisibilityReport], folder: str | 
 
 
 def _write_all(reports: list[VisibilityReport], folder: Path, stem: str, table: pa.Table) -> dict[str, Path]:
-    import cv2
     import pyarrow.parquet as pq
 
     def csv_bytes() -> bytes:
@@ -185,32 +185,26 @@ def _write_all(reports: list[VisibilityReport], folder: Path, stem: str, table: 
         return text.getvalue().encode()
 
     def png_bytes() -> bytes:
+        import cv2
+
         ok, buffer = cv2.imencode(".png", bar_chart(reports))
         if not ok:
             raise ValueError("cv2 could not encode the bar chart")
         return buffer.tobytes()
 
     folder.mkdir(parents=True, exist_ok=True)
-    writers: dict[str, Callable[[Path], None]] = {
-        "parquet": lambda p: pq.write_table(table, p),
-        "csv": lambda p: p.write_bytes(csv_bytes()),
-        "md": lambda p: p.write_text(report_markdown(reports), encoding="utf-8"),
-        "png": lambda p: p.write_bytes(png_bytes()),
-    }
-    return {ext: _atomic(folder / f"{stem}.{ext}", write) for ext, write in writers.items()}
-
-
-def _atomic(path: Path, write: Callable[[Path], None]) -> Path:
-    """write(tmp) next to path, then rename: a reader never sees a partial file."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    paths = {ext: folder / f"{stem}.{ext}" for ext in ("parquet", "csv", "md", "png")}
+    markdown = report_markdown(reports)
+    # The markdown holds every count and name the chart draws: the same markdown, the same chart (and a
+    # rerun need not load OpenCV).
+    chart_current = paths["png"].is_file() and paths["md"].is_file() and \
+        paths["md"].read_text(encoding="utf-8") == markdown
+    write_file_atomically(paths["parquet"], lambda p: pq.write_table(table, p))
+    write_bytes_atomically(paths["csv"], csv_bytes())
+    write_bytes_atomically(paths["md"], markdown.encode("utf-8"))
+    if not chart_current:
+        write_bytes_atomically(paths["png"], png_bytes())
+    return paths
 
 
 def observation_visibility(observation: str, global_ids: Sequence[str], ifc_classes: Sequence[str],

@@ -15,9 +15,9 @@ from bimlabel_core.run_report import report_markdown
 def write_visibility(model_folder: str, manifests: list[dict], site_out: str) -> list[dict]:
     """Per observation, in how many photos each built element is visible, and whether it was detected
     (the paper's Figure 9): report/visibility/ as Parquet, CSV, markdown and a bar chart."""
-    import pyarrow.parquet as pq
 
     from bimlabel_core.cache import read_cached_model
+    from bimlabel_core.parquet_tables import read_parquet
     from bimlabel_core.visibility_report import (
         observation_visibility,
         write_visibility_report,
@@ -28,7 +28,7 @@ def write_visibility(model_folder: str, manifests: list[dict], site_out: str) ->
     folder = Path(site_out) / "report" / "visibility"
     reports = []
     for manifest in manifests:
-        states = pq.read_table(Path(site_out) / "cache" / "observations" / manifest["date"] / "states.parquet")
+        states = read_parquet(Path(site_out) / "cache" / "observations" / manifest["date"] / "states.parquet")
         report = observation_visibility(manifest["date"], model.column("global_id"), model.column("ifc_class"),
                                         model.column("category"), states, manifest["batches"])
         write_visibility_report(report, folder)

@@ -84,3 +84,18 @@ def test_the_summary_has_every_observation_and_the_chart_is_deterministic(tmp_pa
     np.testing.assert_array_equal(bar_chart(reports), bar_chart(reports))
     with pytest.raises(ValueError, match="at least one report"):
         bar_chart([])
+
+
+def test_the_chart_is_redrawn_only_when_the_counts_it_shows_change(tmp_path):
+    folder = tmp_path / "report"
+    paths = write_visibility_report(_report(), folder)
+    chart = paths["png"].read_bytes()
+    paths["png"].write_bytes(b"left alone")  # a chart bimlabel would not redraw keeps whatever is there
+    write_visibility_report(_report(), folder)
+    assert paths["png"].read_bytes() == b"left alone"
+    write_visibility_report(_report(visible={}), folder)  # other verdict counts: a new chart
+    redrawn = cv2.imread(str(paths["png"]))
+    assert redrawn is not None and paths["png"].read_bytes() != chart
+    paths["png"].unlink()
+    write_visibility_report(_report(), folder)  # a missing chart is drawn
+    assert paths["png"].read_bytes() == chart

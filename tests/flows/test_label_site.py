@@ -83,11 +83,16 @@ def test_elements_not_yet_built_are_not_labelled(clean_run, truth_site):
 def test_a_rerun_with_nothing_changed_is_byte_identical(clean_run, truth_site):
     out, _, _ = clean_run
     before = tree_digest(out / "demo_truth" / "dataset")
-    result = bimlabel("label", truth_site, "--out", out, "--quiet")
+    result = bimlabel("label", truth_site, "--out", out, "--quiet", env={"PYTHONPROFILEIMPORTTIME": "1"})
     assert result.returncode == 0, result.stderr
     assert tree_digest(out / "demo_truth" / "dataset") == before
     report = json.loads((out / "demo_truth" / "report" / "run.json").read_text())
     assert all(o["cached_batches"] == o["batches"] for o in report["observations"])
+    # nothing to render, read or draw: the rerun loads none of the heavy stacks (fast start)
+    imported = {line.rsplit("|", 1)[1].strip() for line in result.stderr.splitlines()
+                if line.startswith("import time:")}
+    assert "prefect" in imported
+    assert not imported & {"numba", "pycolmap", "cv2", "pycocotools", "pyarrow.dataset", "ifcopenshell"}
 
 
 def test_a_rerun_keeps_the_dataset_in_place_unless_its_inputs_changed(clean_run, truth_site, tmp_path):
