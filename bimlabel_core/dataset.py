@@ -22,7 +22,9 @@ import numpy as np
 import numpy.typing as npt
 
 from bimlabel_core.atomic_files import write_bytes_atomically
+from bimlabel_core.kernel_threads import two_way_kernel
 from bimlabel_core.labels import ElementLabel, IndexBuffer, decode_box
+from bimlabel_core.scratch_buffers import ScratchBuffers
 
 SPLITS = ("train", "val", "test")
 SplitBy = Literal["image", "observation"]
@@ -128,45 +130,47 @@ def place_image(src: str | Path, dst: str | Path) -> Path:
     return dst
 
 
-def _lookup(element_index: IndexBuffer, table: npt.NDArray, what: str) -> npt.NDArray:
-    """table[element] per pixel, 0 where element_index < 0."""
+def _lookup(element_index: IndexBuffer, table: npt.NDArray, what: str,
+            scratch: ScratchBuffers | None) -> npt.NDArray:
+    """table[element] per pixel, 0 where element_index < 0 (into scratch's buffer named after what)."""
     index = np.asarray(element_index)
     if index.ndim != 2:
         raise ValueError(f"element_index must be 2-D, got shape {index.shape}")
     top = int(index.max(initial=-1))
     if top >= len(table):
         raise ValueError(f"{what} has {len(table)} entries but the buffer holds element {top}")
-    return _lookup_kernel(np.ascontiguousarray(index), np.ascontiguousarray(table))
-
-
-@numba.njit(cache=True, parallel=True)
-def _lookup_kernel(index, table):
-    """One parallel pass (a fancy-indexed lookup of a 20 MP buffer took 0.45 s, this ~10 ms)."""
-    out = np.zeros(index.shape, table.dtype)
-    for r in numba.prange(index.shape[0]):
-        for c in range(index.shape[1]):
-            e = index[r, c]
-            if e >= 0:
-                out[r, c] = table[e]
+    out = (scratch or ScratchBuffers()).array(what, index.shape, table.dtype)
+    _lookup_kernel(np.ascontiguousarray(index), np.ascontiguousarray(table), out)
     return out
 
 
+@two_way_kernel(cache=True)
+def _lookup_kernel(index, table, out):
+    """One parallel pass (a fancy-indexed lookup of a 20 MP buffer took 0.45 s, this ~10 ms)."""
+    for r in numba.prange(index.shape[0]):
+        for c in range(index.shape[1]):
+            e = index[r, c]
+            out[r, c] = table[e] if e >= 0 else 0
+
+
 def write_semantic_png(element_index: IndexBuffer, element_category_id: npt.ArrayLike,
-                       path: str | Path) -> Path:
+                       path: str | Path, scratch: ScratchBuffers | None = None) -> Path:
     """Category id per pixel as a PNG: 0 background (no element, or an unlabelled one).
 
     element_category_id : (n_elements,) int, category id (>= 1) of each element index, 0 for elements
     that are not labelled. The PNG is uint8 while ids fit (<= 255 categories), else uint16.
+    scratch : buffers reused from photo to photo for the pixel values (else a new array).
     """
     table = np.asarray(element_category_id, np.int64)
     if table.ndim != 1 or (table.size and table.min() < 0) or (table.size and table.max() > 65535):
         raise ValueError("element_category_id must be a 1-D array of ids in [0, 65535]")
     dtype = np.uint8 if table.size == 0 or table.max() <= 255 else np.uint16
-    image = _lookup(element_index, table.astype(dtype), "element_category_id")
+    image = _lookup(element_index, table.astype(dtype), "element_category_id", scratch)
     return _write_image(path, image, ".png")
 
 
-def write_instance_png(element_index: IndexBuffer, instance_ids: Mapping[int, int], path: str | Path) -> Path:
+def write_instance_png(element_index: IndexBuffer, instance_ids: Mapping[int, int], path: str | Path,
+                       scratch: ScratchBuffers | None = None) -> Path:
     """Instance id per pixel as a 16-bit PNG: 0 background, else instance_ids[element].
 
     Use the 1-based position of the element's annotation within the image's annotations (in id order)
@@ -179,7 +183,7 @@ def write_instance_png(element_index: IndexBuffer, instance_ids: Mapping[int, in
         if not 1 <= instance <= 65535 or element < 0:
             raise ValueError(f"element {element}: instance id must be in 1..65535, got {instance}")
         table[element] = instance
-    return _write_image(path, _lookup(index, table, "instance_ids"), ".png")
+    return _write_image(path, _lookup(index, table, "instance_ids", scratch), ".png")
 
 
 def _write_image(path: str | Path, image: npt.NDArray, ext: str, params: Sequence[int] = ()) -> Path:

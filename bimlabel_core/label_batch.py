@@ -8,6 +8,7 @@ of rendering.
 from __future__ import annotations
 
 import json
+import queue
 import threading
 from pathlib import Path
 
@@ -17,10 +18,12 @@ from bimlabel_core.cache import file_digest, read_cached_model, write_atomically
 from bimlabel_core.coco import LabelFilter
 from bimlabel_core.dataset import write_crops, write_instance_png, write_overlay_jpg, write_semantic_png
 from bimlabel_core.image_header import image_size, read_photo
+from bimlabel_core.kernel_threads import photo_compute_slot
 from bimlabel_core.label_job import LabelJob, posed_images_by_name
 from bimlabel_core.labels import extract_labels
 from bimlabel_core.parquet_tables import read_parquet
 from bimlabel_core.render.base import Scene, file_priority, get_renderer
+from bimlabel_core.scratch_buffers import ScratchBuffers
 
 UNLABELLED_SEMANTIC = 255
 """Semantic PNG value of pixels showing an element that is there but not labelled (built but not
@@ -28,12 +31,13 @@ confirmed, unmapped, or filtered out): an 'ignore' index for training, not backg
 
 
 _LOCK = threading.Lock()
-_RENDER_SLOT = threading.Lock()
-"""One photo renders at a time per process: the kernels already use every core, and full-size buffers
-of several photos at once would multiply peak memory; downloads and writes overlap it on other threads."""
-_PHOTO_SLOTS = threading.BoundedSemaphore(2)
-"""Photos in flight per process, whatever the number of batch threads: one rendering while the one
-before writes its PNGs keeps the cores busy; more would only hold more full-size buffers."""
+PHOTOS_IN_FLIGHT = 2
+"""Photos in flight per process, whatever the number of batch threads: two keep the cores busy (on two
+cores each renders on its own core; on more, one renders while the other writes its PNGs); more would
+only hold more full-size buffers (kernel_threads.photo_compute_slot)."""
+_PHOTO_SLOTS: queue.Queue[ScratchBuffers] = queue.Queue()
+for _ in range(PHOTOS_IN_FLIGHT):
+    _PHOTO_SLOTS.put(ScratchBuffers())  # a photo in flight holds one; its buffers serve the next photo
 _DECODE_SLOT = threading.Lock()
 """One photo decoded (overlay, crops) at a time per process: a 20 MP photo is 60 MB as pixels."""
 _MODELS: dict[str, object] = {}
@@ -85,12 +89,14 @@ def run_label_job(job: LabelJob, out_folder: Path) -> dict:
 
     def write(tmp: Path) -> None:
         for name in job.image_names:
+            scratch = _PHOTO_SLOTS.get()
             try:
-                with _PHOTO_SLOTS:
-                    records["images"].append(_label_one(job, name, poses, renderer, labelled, semantic_table,
-                                                        category_of, guid, ifc_class, label_filter, tmp))
+                records["images"].append(_label_one(job, name, poses, renderer, labelled, semantic_table,
+                                                    category_of, guid, ifc_class, label_filter, tmp, scratch))
             except ValueError as exc:
                 records["failed"].append([name, str(exc)])
+            finally:
+                _PHOTO_SLOTS.put(scratch)
         (tmp / "records.json").write_text(json.dumps(records, sort_keys=True, separators=(",", ":")))
 
     write_atomically(out_folder, write)
@@ -113,7 +119,7 @@ def _stem(name: str) -> str:
 
 
 def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of, guid, ifc_class,
-               label_filter, tmp: Path) -> dict:
+               label_filter, tmp: Path, scratch: ScratchBuffers) -> dict:
     if name not in poses:
         raise ValueError(f"{name}: no pose in {job.cameras_path}")
     pose = poses[name]
@@ -122,11 +128,10 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
     if (width, height) != (pose.camera.width, pose.camera.height):
         raise ValueError(f"{photo}: the photo is {width} x {height} px but its camera is "
                          f"{pose.camera.width} x {pose.camera.height} px")
-    with _RENDER_SLOT:
-        rendering = renderer.render(pose.camera, pose.cam_from_world)
-        index, visible_px = rendering.element_index, rendering.visible_px
-        del rendering  # its depth buffer is not used: free it before the PNGs are written
+    with photo_compute_slot():
+        index = renderer.render(pose.camera, pose.cam_from_world, scratch).element_index
         labels = extract_labels(index)
+        visible_px = {e: label.area_px for e, label in labels.items()}  # every element in the buffer
         wanted = [e for e in sorted(labels) if labelled[e]]
         # full silhouettes (the costly part) only of elements the visible-pixel rule can keep
         sized = [e for e in wanted if label_filter.keeps(labels[e], labels[e].area_px)]
@@ -137,16 +142,16 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
     table = semantic_table.copy()
     filtered = np.setdiff1d(np.array(wanted, np.int64), np.array(kept, np.int64))
     table[filtered] = UNLABELLED_SEMANTIC
-    write_semantic_png(index, table, tmp / "semantic" / f"{stem}.png")
+    write_semantic_png(index, table, tmp / "semantic" / f"{stem}.png", scratch)
     write_instance_png(index, {e: k + 1 for k, e in enumerate(kept)},
-                       tmp / "instances" / f"{stem}.png")
+                       tmp / "instances" / f"{stem}.png", scratch)
     chosen = [labels[e] for e in kept]
     ties = []
     if name in job.overlay_names:  # the sample photos also list the pixels a depth tie decided
         model = _model(job.model_folder)
         states = read_parquet(job.states_path)
         exists = np.asarray(states.column("exists").to_numpy(zero_copy_only=False), bool)
-        with _RENDER_SLOT:
+        with photo_compute_slot():
             other = _renderer(job, model, exists, reversed_ties=True).render(pose.camera, pose.cam_from_world)
         differ = index != other.element_index
         pairs, counts = np.unique(np.stack([index[differ], other.element_index[differ]]),

@@ -18,6 +18,7 @@ import numpy.typing as npt
 
 from bimlabel_core.camera_models import Camera, unsupported_for_rendering
 from bimlabel_core.render import BACKENDS
+from bimlabel_core.scratch_buffers import ScratchBuffers
 
 NEAR_M = 1e-4
 """Surfaces closer to the camera centre than this (z, metres) are not drawn."""
@@ -91,14 +92,25 @@ class Rendering:
     """(height, width) int32 element index of the first surface along each pixel's ray, -1 for none."""
     depth_m: npt.NDArray[np.float32]
     """(height, width) float32 camera-frame z of that surface, metres; inf for none."""
-    visible_px: dict[int, int] = field(default_factory=dict)
-    """element index -> pixels in element_index."""
+    counted_px: dict[int, int] | None = field(default=None, repr=False)
+    """visible_px when the backend counted them already; else counted on first use."""
+
+    @property
+    def visible_px(self) -> dict[int, int]:
+        """element index -> pixels in element_index."""
+        if self.counted_px is None:
+            object.__setattr__(self, "counted_px", visible_counts(self.element_index))
+        return self.counted_px
 
 
 class Renderer(Protocol):
     """Prepared once per scene (uploads, acceleration structures); render() once per photo."""
 
-    def render(self, camera: Camera, cam_from_world: npt.ArrayLike) -> Rendering: ...
+    def render(self, camera: Camera, cam_from_world: npt.ArrayLike,
+               scratch: ScratchBuffers | None = None) -> Rendering:
+        """scratch: buffers to draw into, reused from photo to photo (the Rendering's arrays are then
+        valid until the next render into the same scratch); a backend may allocate its own instead."""
+        ...
 
     def full_silhouette_px(self, camera: Camera, cam_from_world: npt.ArrayLike, elements: list[int],
                            margin: float = DEFAULT_AMODAL_MARGIN) -> dict[int, int]:
@@ -165,9 +177,11 @@ def visible_counts(element_index: npt.NDArray[np.int32]) -> dict[int, int]:
 def _histogram(values):
     import numba
 
+    from bimlabel_core.kernel_threads import two_way_kernel
+
     global _HISTOGRAM
     if _HISTOGRAM is None:
-        @numba.njit(cache=True, parallel=True)
+        @two_way_kernel(cache=True)
         def histogram(values):
             top = -1
             for v in values:

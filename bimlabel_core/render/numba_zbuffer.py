@@ -19,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bimlabel_core.camera_models import Camera, cam_from_img, pixel_grid_rays
+from bimlabel_core.kernel_threads import two_way_kernel
 from bimlabel_core.render.base import (
     DEFAULT_AMODAL_MARGIN,
     NEAR_M,
@@ -27,9 +28,9 @@ from bimlabel_core.render.base import (
     canvas_margin_px,
     check_renderable,
     pose_matrix,
-    visible_counts,
 )
 from bimlabel_core.render.camera_cache import CameraCache
+from bimlabel_core.scratch_buffers import ScratchBuffers
 
 TILE = 8
 BOX_MARGIN_M = 0.01
@@ -127,7 +128,7 @@ def closed_solids(vertices: np.ndarray, faces: np.ndarray, face_element: np.ndar
     return np.where(closed, sign, 0).astype(np.int8)[face_element], box
 
 
-@numba.njit(cache=True, parallel=True)
+@two_way_kernel(cache=True)
 def _drop_back_faces(v, faces, cull, bbox):
     """Empty the box (so no tile is ever visited) of faces turned away: sign(det) == cull[f] != 0."""
     for f in numba.prange(faces.shape[0]):
@@ -231,18 +232,21 @@ class NumbaRenderer:
         _drop_back_faces(vertices_cam, self.faces, cull, bbox)
         return tri, bbox
 
-    def render(self, camera: Camera, cam_from_world: npt.ArrayLike) -> Rendering:
+    def render(self, camera: Camera, cam_from_world: npt.ArrayLike,
+               scratch: ScratchBuffers | None = None) -> Rendering:
         check_renderable(camera)
         rays = self._camera_rays(camera, (0, 0))
         tri, bbox = self._triangles(cam_from_world)
         ranges = _tile_ranges(bbox, rays.nodes, rays.level_info)
         order = np.argsort(tri[:, 10], kind="stable")
-        index = np.full((camera.height, camera.width), -1, np.int32)
-        depth = np.full((camera.height, camera.width), np.inf, np.float32)
+        shape = (camera.height, camera.width)
+        scratch = scratch or ScratchBuffers()
+        index = scratch.full("element_index", shape, -1, np.int32)
+        depth = scratch.full("depth_m", shape, np.inf, np.float32)
         _render_kernel(tri, bbox, ranges, order, self.face_element, self.priority, self.scene.tie_tolerance_m,
                        rays.mode, rays.affine, rays.grid, rays.nodes, rays.rows,
                        index, depth, min(self.bands, rays.tiles_h), NEAR_M)
-        return Rendering(index, depth, visible_counts(index))
+        return Rendering(index, depth)
 
     def full_silhouette_px(self, camera: Camera, cam_from_world: npt.ArrayLike, elements: list[int],
                            margin: float = DEFAULT_AMODAL_MARGIN) -> dict[int, int]:
@@ -321,7 +325,7 @@ def _tile_bounds(mode, affine, grid, corners, canvas_h, canvas_w, mx, my, height
     return bounds, rows, valid
 
 
-@numba.njit(cache=True, parallel=True)
+@two_way_kernel(cache=True)
 def _setup_triangles(v, faces, near):
     """Per face: oriented edge-cone normals c0, c1, c2, det and the nearest z in front of the camera
     (11 floats), and the normalised-plane bounding box of the part in front of z = near
@@ -371,7 +375,7 @@ def _overlaps(nodes, n, bx0, bx1, by0, by1):
     return not (nodes[n, 0] > bx1 or nodes[n, 1] < bx0 or nodes[n, 2] > by1 or nodes[n, 3] < by0)
 
 
-@numba.njit(cache=True, parallel=True)
+@two_way_kernel(cache=True)
 def _tile_ranges(bbox, nodes, level_info):
     """Per face, the rectangle of tiles [r0, r1) x [c0, c1) whose ray boxes meet its box (a pyramid
     descent from the root, once per face); r0 = r1 = 0 when none does."""
@@ -485,7 +489,7 @@ def _pixel_window(bbox, f, affine, mx, my):
             np.int64(max(-1.0, min(row0, big))), np.int64(max(-1.0, min(row1, big))))
 
 
-@numba.njit(cache=True, parallel=True)
+@two_way_kernel(cache=True)
 def _render_kernel(tri, bbox, ranges, order, face_element, priority, tie_m, mode, affine, grid, nodes, rows,
                    index, depth, bands, near):
     """Faces in `order` (nearest first); a tile whose farthest drawn depth is nearer than a face's
@@ -662,7 +666,7 @@ def _grid_row_bits_exact(t, grid, ir, ic0, lo, hi):
     return bits
 
 
-@numba.njit(cache=True, parallel=True)
+@two_way_kernel(cache=True)
 def _silhouette_kernel(tri, bbox, ranges, spans, mode, affine, grid, corners, mx, my, height, width,
                        canvas_h, canvas_w, nodes, valid, deviation, tj_first, tj_end, bands, near):
     """Pixels of each element's union of faces (no occlusion) on the canvas: one 64-bit mask per tile,

@@ -105,7 +105,8 @@ class ReferenceRenderer:
         directions, shape = _pixel_rays(camera, margin_px)
         return centre, directions @ rotation, shape  # rows of R^T d; |d_z| = 1 keeps depth = z
 
-    def render(self, camera: Camera, cam_from_world: npt.ArrayLike) -> Rendering:
+    def render(self, camera: Camera, cam_from_world: npt.ArrayLike, scratch=None) -> Rendering:
+        """scratch is not used: this backend allocates its own buffers."""
         check_renderable(camera)
         centre, directions, shape = self._world_rays(camera, cam_from_world)
         index = np.full(len(directions), -1, np.int64)

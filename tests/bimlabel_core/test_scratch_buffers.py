@@ -1,0 +1,38 @@
+"""Tests of bimlabel_core.scratch_buffers and of a rendering into them."""
+
+import numpy as np
+
+from bimlabel_core.render.base import Scene, get_renderer, visible_counts
+from bimlabel_core.scratch_buffers import ScratchBuffers
+from tests.bimlabel_core.render_cases import CAMERAS, site_poses
+
+
+def test_an_array_is_handed_back_while_its_shape_and_dtype_stay_the_same():
+    scratch = ScratchBuffers()
+    a = scratch.full("index", (4, 5), -1, np.int32)
+    assert (a == -1).all() and a.flags.c_contiguous
+    a[:] = 7
+    b = scratch.full("index", (4, 5), -1, np.int32)
+    assert b is a and (b == -1).all()
+    assert scratch.array("index", (5, 4), np.int32) is not a
+    assert scratch.array("index", (5, 4), np.int64).dtype == np.int64
+    assert scratch.array("other", (5, 4), np.int64) is not scratch.array("index", (5, 4), np.int64)
+    assert scratch.nbytes == 2 * 5 * 4 * 8
+
+
+def test_renderings_into_scratch_equal_fresh_ones_and_reuse_its_memory(schependomlaan_model):
+    renderer = get_renderer("numba", Scene.from_model(schependomlaan_model))
+    scratch = ScratchBuffers()
+    poses = site_poses(schependomlaan_model, 4, 2)
+    camera = CAMERAS[1]
+    first = renderer.render(camera, poses[0], scratch)
+    kept = first.element_index.copy(), dict(first.visible_px)
+    for pose in poses[1:]:
+        into = renderer.render(camera, pose, scratch)
+        fresh = renderer.render(camera, pose)
+        assert into.element_index is first.element_index  # the same buffer, drawn over
+        np.testing.assert_array_equal(into.element_index, fresh.element_index)
+        np.testing.assert_array_equal(into.depth_m, fresh.depth_m)
+        assert into.visible_px == fresh.visible_px == visible_counts(fresh.element_index)
+    np.testing.assert_array_equal(renderer.render(camera, poses[0], scratch).element_index, kept[0])
+    assert renderer.render(camera, poses[0], scratch).visible_px == kept[1]
