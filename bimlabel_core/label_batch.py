@@ -129,7 +129,7 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
         raise ValueError(f"{photo}: the photo is {width} x {height} px but its camera is "
                          f"{pose.camera.width} x {pose.camera.height} px")
     with photo_compute_slot():
-        index = renderer.render(pose.camera, pose.cam_from_world, scratch).element_index
+        index = renderer.render(pose.camera, pose.cam_from_world, scratch, with_depth=False).element_index
         labels = extract_labels(index)
         visible_px = {e: label.area_px for e, label in labels.items()}  # every element in the buffer
         wanted = [e for e in sorted(labels) if labelled[e]]
@@ -152,7 +152,8 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
         states = read_parquet(job.states_path)
         exists = np.asarray(states.column("exists").to_numpy(zero_copy_only=False), bool)
         with photo_compute_slot():
-            other = _renderer(job, model, exists, reversed_ties=True).render(pose.camera, pose.cam_from_world)
+            other = _renderer(job, model, exists, reversed_ties=True).render(pose.camera, pose.cam_from_world,
+                                                                             with_depth=False)
         differ = index != other.element_index
         pairs, counts = np.unique(np.stack([index[differ], other.element_index[differ]]),
                                   axis=1, return_counts=True)

@@ -90,8 +90,9 @@ class Rendering:
 
     element_index: npt.NDArray[np.int32]
     """(height, width) int32 element index of the first surface along each pixel's ray, -1 for none."""
-    depth_m: npt.NDArray[np.float32]
-    """(height, width) float32 camera-frame z of that surface, metres; inf for none."""
+    depth_m: npt.NDArray[np.float32] | None
+    """(height, width) float32 camera-frame z of that surface, metres; inf for none (None when the
+    render was asked for no depth)."""
     counted_px: dict[int, int] | None = field(default=None, repr=False)
     """visible_px when the backend counted them already; else counted on first use."""
 
@@ -106,10 +107,11 @@ class Rendering:
 class Renderer(Protocol):
     """Prepared once per scene (uploads, acceleration structures); render() once per photo."""
 
-    def render(self, camera: Camera, cam_from_world: npt.ArrayLike,
-               scratch: ScratchBuffers | None = None) -> Rendering:
+    def render(self, camera: Camera, cam_from_world: npt.ArrayLike, scratch: ScratchBuffers | None = None,
+               with_depth: bool = True) -> Rendering:
         """scratch: buffers to draw into, reused from photo to photo (the Rendering's arrays are then
-        valid until the next render into the same scratch); a backend may allocate its own instead."""
+        valid until the next render into the same scratch); a backend may allocate its own instead.
+        with_depth=False: the caller needs no depth_m (a backend may leave it None, saving a buffer)."""
         ...
 
     def full_silhouette_px(self, camera: Camera, cam_from_world: npt.ArrayLike, elements: list[int],

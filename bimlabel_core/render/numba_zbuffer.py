@@ -232,21 +232,20 @@ class NumbaRenderer:
         _drop_back_faces(vertices_cam, self.faces, cull, bbox)
         return tri, bbox
 
-    def render(self, camera: Camera, cam_from_world: npt.ArrayLike,
-               scratch: ScratchBuffers | None = None) -> Rendering:
+    def render(self, camera: Camera, cam_from_world: npt.ArrayLike, scratch: ScratchBuffers | None = None,
+               with_depth: bool = True) -> Rendering:
         check_renderable(camera)
         rays = self._camera_rays(camera, (0, 0))
         tri, bbox = self._triangles(cam_from_world)
         ranges = _tile_ranges(bbox, rays.nodes, rays.level_info)
         order = np.argsort(tri[:, 10], kind="stable")
         shape = (camera.height, camera.width)
-        scratch = scratch or ScratchBuffers()
-        index = scratch.full("element_index", shape, -1, np.int32)
-        depth = scratch.full("depth_m", shape, np.inf, np.float32)
+        index = (scratch or ScratchBuffers()).array("element_index", shape, np.int32)  # the kernel fills it
+        depth = np.empty(shape if with_depth else (0, 0), np.float32)
         _render_kernel(tri, bbox, ranges, order, self.face_element, self.priority, self.scene.tie_tolerance_m,
                        rays.mode, rays.affine, rays.grid, rays.nodes, rays.rows,
-                       index, depth, min(self.bands, rays.tiles_h), NEAR_M)
-        return Rendering(index, depth)
+                       index, depth, with_depth, min(self.bands, rays.tiles_h), NEAR_M)
+        return Rendering(index, depth if with_depth else None)
 
     def full_silhouette_px(self, camera: Camera, cam_from_world: npt.ArrayLike, elements: list[int],
                            margin: float = DEFAULT_AMODAL_MARGIN) -> dict[int, int]:
@@ -491,15 +490,21 @@ def _pixel_window(bbox, f, affine, mx, my):
 
 @two_way_kernel(cache=True)
 def _render_kernel(tri, bbox, ranges, order, face_element, priority, tie_m, mode, affine, grid, nodes, rows,
-                   index, depth, bands, near):
+                   index, depth, keep_depth, bands, near):
     """Faces in `order` (nearest first); a tile whose farthest drawn depth is nearer than a face's
     nearest point (less the tie tolerance) is skipped for that face (hierarchical z), which the exact
     per-pixel test would reject anyway. A surface wins a pixel when it is nearer by more than tie_m,
-    or within tie_m and of better (lower) element priority, or of equal priority and nearer."""
+    or within tie_m and of better (lower) element priority, or of equal priority and nearer.
+
+    Every band starts its rows of index at -1 and keeps its depths in a buffer of its own rows, copied
+    to depth (same shape as index) only with keep_depth: no full-frame depth buffer is needed."""
     height, width = index.shape
     tiles_h, tiles_w = -(-height // TILE), -(-width // TILE)
     for band in numba.prange(bands):
         tr0, tr1 = band * tiles_h // bands, (band + 1) * tiles_h // bands
+        rb0, rb1 = min(tr0 * TILE, height), min(tr1 * TILE, height)
+        index[rb0:rb1, :] = -1
+        band_depth = np.full((rb1 - rb0, width), np.inf, np.float32)
         tile_far = np.full(((tr1 - tr0), tiles_w), np.inf)
         for o in range(order.shape[0]):
             f = order[o]
@@ -539,19 +544,21 @@ def _render_kernel(tri, bbox, ranges, order, face_element, priority, tie_m, mode
                                 s = w0 + w1 + w2
                                 if s > 0.0:
                                     z = t[9] / s
-                                    d = depth[r, c]
+                                    d = band_depth[r - rb0, c]
                                     if z >= near and (z < d - tie_m or (z <= d + tie_m and (
                                             priority[element] < priority[index[r, c]] or (
                                                 priority[element] == priority[index[r, c]] and z < d)))):
-                                        depth[r, c] = z
+                                        band_depth[r - rb0, c] = z
                                         index[r, c] = element
                                         wrote = True
                     if wrote:
                         far = 0.0
                         for r in range(ti * TILE, min((ti + 1) * TILE, height)):
                             for c in range(tj * TILE, min((tj + 1) * TILE, width)):
-                                far = max(far, np.float64(depth[r, c]))
+                                far = max(far, np.float64(band_depth[r - rb0, c]))
                         tile_far[ti - tr0, tj] = far
+        if keep_depth:
+            depth[rb0:rb1, :] = band_depth
 
 
 @numba.njit(cache=True, inline="always")

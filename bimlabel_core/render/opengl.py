@@ -230,8 +230,9 @@ class OpenGLRenderer:
         faces_of_keys(face_d, self.key_face, KEY_TOP)
         return face_a, face_b, face_c, face_d
 
-    def render(self, camera: Camera, cam_from_world: npt.ArrayLike, scratch=None) -> Rendering:
-        """scratch is not used: this backend allocates its own buffers."""
+    def render(self, camera: Camera, cam_from_world: npt.ArrayLike, scratch=None,
+               with_depth: bool = True) -> Rendering:
+        """scratch and with_depth are not used: this backend allocates its own buffers."""
         check_renderable(camera)
         rays, layout = self._render_layout(camera)
         index = np.full(camera.height * camera.width, -1, np.int32)

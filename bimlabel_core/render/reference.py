@@ -105,8 +105,9 @@ class ReferenceRenderer:
         directions, shape = _pixel_rays(camera, margin_px)
         return centre, directions @ rotation, shape  # rows of R^T d; |d_z| = 1 keeps depth = z
 
-    def render(self, camera: Camera, cam_from_world: npt.ArrayLike, scratch=None) -> Rendering:
-        """scratch is not used: this backend allocates its own buffers."""
+    def render(self, camera: Camera, cam_from_world: npt.ArrayLike, scratch=None,
+               with_depth: bool = True) -> Rendering:
+        """scratch and with_depth are not used: this backend allocates its own buffers."""
         check_renderable(camera)
         centre, directions, shape = self._world_rays(camera, cam_from_world)
         index = np.full(len(directions), -1, np.int64)

@@ -36,3 +36,13 @@ def test_renderings_into_scratch_equal_fresh_ones_and_reuse_its_memory(schependo
         assert into.visible_px == fresh.visible_px == visible_counts(fresh.element_index)
     np.testing.assert_array_equal(renderer.render(camera, poses[0], scratch).element_index, kept[0])
     assert renderer.render(camera, poses[0], scratch).visible_px == kept[1]
+
+
+def test_a_render_without_depth_draws_the_same_index_and_keeps_no_depth(schependomlaan_model):
+    renderer = get_renderer("numba", Scene.from_model(schependomlaan_model))
+    for camera, pose in zip(CAMERAS[:3], site_poses(schependomlaan_model, 4, 2), strict=False):
+        full = renderer.render(camera, pose)
+        bare = renderer.render(camera, pose, ScratchBuffers(), with_depth=False)
+        assert bare.depth_m is None and np.isfinite(full.depth_m[full.element_index >= 0]).all()
+        np.testing.assert_array_equal(bare.element_index, full.element_index)
+        assert bare.visible_px == full.visible_px
