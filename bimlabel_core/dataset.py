@@ -238,10 +238,13 @@ def write_overlay_jpg(image_bgr_or_path: npt.NDArray[np.uint8] | str | Path, lab
     font_scale = max(0.4, max(image.shape[:2]) / 2000)
     for label in labels:
         crop, x0, y0 = decode_box(label)
-        colour = np.array(element_colour(label.element), np.float32)
+        colour = element_colour(label.element)
         region = image[y0:y0 + crop.shape[0], x0:x0 + crop.shape[1]]
-        inside = crop.astype(bool)
-        region[inside] = (region[inside] * (1 - alpha) + colour * alpha).astype(np.uint8)
+        paint = np.empty_like(region)
+        paint[:] = colour
+        # the tint over the label's box (OpenCV's blend, rounded), copied into the photo on the label's
+        # mask in place: numpy's masked indexing of a large element's pixels took seconds per 20 MP photo
+        cv2.copyTo(cv2.addWeighted(region, 1.0 - alpha, paint, alpha, 0.0), crop, region)
         contours, _ = cv2.findContours(crop, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(image, contours, -1, tuple(int(c) for c in colour), thickness, offset=(x0, y0))
     for label, name in zip(labels, names, strict=True):

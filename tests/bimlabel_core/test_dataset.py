@@ -287,6 +287,21 @@ def test_overlay_and_crops_are_written_per_label(tmp_path):
     overlay = dataset.write_overlay_jpg(photo, labels, names, tmp_path / "overlay" / "o.jpg")
     drawn = cv2.imread(str(overlay))
     assert drawn.shape == (H, W, 3) and np.abs(drawn.astype(int) - 128).max() > 40
+    big = np.repeat(np.repeat(index, 10, axis=0), 10, axis=1)  # 640 x 480: room inside every mask
+    big_labels = list(extract_labels(big).values())
+    drawn = cv2.imread(str(dataset.write_overlay_jpg(np.full((10 * H, 10 * W, 3), 128, np.uint8), big_labels,
+                                                     names, tmp_path / "overlay" / "big.jpg")))
+    inner = cv2.erode((big >= 0).astype(np.uint8), np.ones((9, 9), np.uint8)) > 0  # away from outlines
+    for label in big_labels:  # each mask tinted with its element's colour at alpha 0.45 (JPEG error aside)
+        pixels = inner & (big == label.element)
+        for other in big_labels:  # captions sit at the boxes' top-left corners
+            x, y = other.bbox_xywh[:2]
+            pixels[max(0, y - 20):y + 30, x:x + 320] = False
+        tint = 128 * 0.55 + np.array(dataset.element_colour(label.element), float) * 0.45
+        assert pixels.sum() > 50
+        assert np.abs(np.median(drawn[pixels].astype(float), axis=0) - tint).max() <= 4
+    outside = cv2.erode((big < 0).astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+    assert np.abs(np.median(drawn[outside].astype(float), axis=0) - 128).max() <= 2
     categories = [ELEMENTS[lb.element][0] for lb in labels]
     crops = dataset.write_crops(photo, labels, categories, tmp_path, "IMG_0002",
                                 [_guid(lb.element) for lb in labels], margin=0.1)
