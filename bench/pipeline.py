@@ -56,7 +56,7 @@ PROFILED = {
     "silhouette_kernel": "_silhouette_kernel", "render_kernel": "_render_kernel", "tile_ranges": "_tile_ranges",
     "setup_triangles": "_setup_triangles", "camera_rays_setup": "_camera_rays", "extract_labels": "extract_labels",
     "png_lookup": "_lookup", "png_encode": "imencode", "overlay_jpg": "write_overlay_jpg",
-    "visible_histogram": "visible_counts", "image_size": "image_size", "label_one": "_label_one",
+    "image_size": "image_size", "label_one": "_label_one",
 }
 """Profile rows: name -> function name as cProfile reports it (cumulative seconds)."""
 

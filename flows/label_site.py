@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 from typing import Literal
 
-from prefect import flow, get_run_logger, task
+from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 from prefect.task_runners import ThreadPoolTaskRunner
 
@@ -22,6 +22,7 @@ from bimlabel_core.ifc_model import IngestSettings
 from bimlabel_core.label_job import LabelJob
 from bimlabel_core.schedule import load_schedule, write_schedule_table
 from bimlabel_core.site import COMPUTED, is_url, read_site
+from flows.plain_parameters import plain_parameter_flow
 from flows.task_runners import DASK_WORKERS, THREAD_WORKERS, task_runner_for
 from tasks.fetch import fetch_photos, list_photos, local_input
 from tasks.model import load_model_folder
@@ -52,8 +53,8 @@ def site_schedule(schedule_path: str | None, ifc_paths: list[str], cache_dir: st
     return None if schedule is None else str(write_schedule_table(schedule, Path(cache_dir) / "schedule.parquet"))
 
 
-@flow(name="label-observation", flow_run_name="{site_name}-{date}",
-      task_runner=ThreadPoolTaskRunner(max_workers=THREAD_WORKERS))
+@plain_parameter_flow(name="label-observation", flow_run_name="{site_name}-{date}",
+                      task_runner=ThreadPoolTaskRunner(max_workers=THREAD_WORKERS))
 def label_observation(site_file: str, site_name: str, date: str, model_folder: str, categories: tuple[str, ...],
                       schedule: str | None, ifc_paths: list[str], site_out: str, backend: str,
                       batch_size: int) -> dict:
@@ -111,7 +112,7 @@ def label_observation(site_file: str, site_name: str, date: str, model_folder: s
     return manifest
 
 
-@flow(name="label-site", flow_run_name="{site_file}")
+@plain_parameter_flow(name="label-site", flow_run_name="{site_file}")
 def label_site(site_file: str, out: str = "out", dates: list[str] | None = None, backend: str | None = None,
                seed: int | None = None, batch_size: int | None = None,
                runner: Literal["threads", "dask"] = "threads", dask_address: str | None = None,

@@ -24,6 +24,8 @@ from contextlib import AbstractContextManager, contextmanager, nullcontext
 from typing import TYPE_CHECKING
 from urllib.parse import urlparse
 
+from flows.malloc_arenas import ARENAS
+
 if TYPE_CHECKING:
     from prefect.task_runners import TaskRunner
 
@@ -74,7 +76,8 @@ def _dask_runner(address: str | None, workers: int) -> Iterator[TaskRunner]:
         return
     # the local workers share this machine's cores: numba threads per worker so that they add up to them
     threads = max(1, (os.cpu_count() or 1) // workers)
-    env = {"PREFECT_API_URL": api_url, "NUMBA_NUM_THREADS": str(threads), "DASK_LOGGING__DISTRIBUTED": "warning"}
+    env = {"PREFECT_API_URL": api_url, "NUMBA_NUM_THREADS": str(threads), "DASK_LOGGING__DISTRIBUTED": "warning",
+           "MALLOC_ARENA_MAX": str(ARENAS)}
     log = logging.getLogger("distributed")
     level = log.level
     log.setLevel(logging.WARNING)  # its INFO lines are the cluster's start and stop

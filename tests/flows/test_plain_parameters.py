@@ -1,0 +1,43 @@
+"""Plain flow parameters are stored as Prefect's FastAPI encoder would store them, without FastAPI."""
+
+import dataclasses
+import math
+from pathlib import Path
+
+import pytest
+from prefect import Flow
+
+from flows.plain_parameters import PlainParameterFlow, is_plain
+
+
+def _f(**kwargs):
+    return kwargs
+
+
+PLAIN = {"site_file": "/sites/a/site.toml", "dates": ["2026-04-15", "2026-06-15"], "backend": None,
+         "seed": 7, "ratio": 0.25, "flag": True, "categories": ("wall", "slab"), "nested": {"a": [1, (2, 3)]},
+         "not_a_number": math.inf, "empty": [], "nothing": {}}
+
+
+@dataclasses.dataclass
+class Spec:
+    path: Path
+    size: int
+
+
+@pytest.mark.parametrize("parameters", [PLAIN, {"path": Path("/x/y")}, {"spec": Spec(Path("/a"), 3)},
+                                        {"mixed": ["a", Path("/b")]}, {"keys": {1: "one"}}])
+def test_parameters_are_stored_as_prefects_own_encoder_stores_them(parameters):
+    plain, prefect = PlainParameterFlow(_f, name="plain"), Flow(_f, name="prefect")
+    assert plain.serialize_parameters(parameters) == prefect.serialize_parameters(parameters)
+
+
+def test_what_counts_as_plain():
+    assert all(is_plain(v) for v in PLAIN.values())
+    assert not any(is_plain(v) for v in (Path("/a"), Spec(Path("/a"), 1), {1: "a"}, [b"bytes"], {"a": {2}}))
+
+
+def test_a_copy_with_other_options_keeps_the_plain_encoding():
+    copy = PlainParameterFlow(_f, name="plain").with_options(name="other", retries=2)
+    assert isinstance(copy, PlainParameterFlow) and copy.name == "other" and copy.retries == 2
+    assert copy.serialize_parameters(PLAIN) == Flow(_f, name="prefect").serialize_parameters(PLAIN)
