@@ -9,6 +9,9 @@ from prefect import Flow
 
 from flows.plain_parameters import PlainParameterFlow, is_plain
 
+# Prefect's own encoder imports FastAPI, whose telemetry module imports a deprecated opentelemetry path
+pytestmark = pytest.mark.filterwarnings("ignore:The opentelemetry._logs module is deprecated:DeprecationWarning")
+
 
 def _f(**kwargs):
     return kwargs
