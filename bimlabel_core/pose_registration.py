@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
+from os import PathLike
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +24,7 @@ def register_reconstruction(reconstruction_dir: str | Path, spec, base_dir: str 
     """Poses of the reconstruction moved into the BIM frame (metres) by the site file's registration."""
     poses = load_reconstruction(reconstruction_dir)
     ifc_file = None
-    if isinstance(spec, dict) and spec.get("ifc_map_conversion"):
+    if isinstance(spec, Mapping) and spec.get("ifc_map_conversion"):
         if ifc_path is None:
             raise ValueError("registration ifc_map_conversion needs an IFC file")
         from bimlabel_core.ifc_model import open_ifc
@@ -63,9 +65,10 @@ def observation_inputs_digest(reconstruction_dir: str | Path, spec, base_dir: st
     """SHA-256 over what an observation's poses depend on: the model files pycolmap reads, the
     registration spec, and the control point file or the IFC model that the spec names."""
     files = reconstruction_files(reconstruction_dir)
-    if isinstance(spec, dict) and isinstance(spec.get("gcp"), str):
+    # the same spec forms registration_from_spec reads files for
+    if isinstance(spec, Mapping) and isinstance(spec.get("gcp"), str | PathLike):
         files.append(Path(base_dir) / spec["gcp"])
-    if isinstance(spec, dict) and spec.get("ifc_map_conversion") and ifc_path is not None:
+    if isinstance(spec, Mapping) and spec.get("ifc_map_conversion") and ifc_path is not None:
         files.append(Path(ifc_path))
     present = [f for f in files if f.is_file()]  # a missing one fails in the registration, by name
     extra = json.dumps({"spec": spec, "missing": [str(f) for f in files if f not in present],

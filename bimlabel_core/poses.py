@@ -8,8 +8,6 @@ BIM frame in metres, through a similarity ``world_from_sfm``; the camera frame s
 from __future__ import annotations
 
 import math
-import os
-import uuid
 from collections.abc import Iterable
 from dataclasses import dataclass
 from os import PathLike
@@ -21,6 +19,7 @@ import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from bimlabel_core.atomic_files import write_file_atomically
 from bimlabel_core.camera_models import Camera
 from bimlabel_core.parquet_tables import read_parquet
 from bimlabel_core.registration import decompose_similarity, transform_points
@@ -342,22 +341,14 @@ def camera_table(poses: PoseSet | Iterable[ImagePose]) -> pa.Table:
 
 
 def write_camera_table(table: pa.Table, path: str | PathLike[str]) -> Path:
-    """Write the camera table as Parquet atomically (a temporary file, then ``os.replace``).
+    """Write the camera table as Parquet atomically (atomic_files.write_file_atomically).
 
     Returns
     -------
     Path
         ``path``.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")  # same folder: replace is atomic
-    try:
-        pq.write_table(table, temporary)
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)
-    return path
+    return write_file_atomically(path, lambda temporary: pq.write_table(table, temporary))
 
 
 def read_camera_table(path: str | PathLike[str]) -> tuple[ImagePose, ...]:

@@ -484,12 +484,9 @@ def write_schedule_table(schedule: Schedule, path: str | os.PathLike) -> Path:
     }).replace_schema_metadata({"source": schedule.source})
     import pyarrow.parquet as pq
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    pq.write_table(table, tmp)
-    tmp.replace(path)
-    return path
+    from bimlabel_core.atomic_files import write_file_atomically
+
+    return write_file_atomically(path, lambda tmp: pq.write_table(table, tmp))
 
 
 def read_schedule_table(path: str | os.PathLike) -> Schedule:

@@ -1,9 +1,9 @@
 """Full-size arrays kept from one photo to the next, so each photo does not fault in fresh memory.
 
-A 20 MP photo needs a handful of full-frame buffers (element index, depth, the PNGs' pixel values),
-80 MB each at most. Allocating them anew per photo had the kernel fault in and zero every page each
-time: 0.03-0.3 s per buffer here, as much as a render. A ScratchBuffers holds one array per name and
-hands it back while the shape and dtype stay the same.
+A 20 MP photo needs a few full-frame buffers (the element index, the PNGs' pixel values), 80 MB each
+at most. Allocating them anew per photo had the kernel fault in and zero every page each time:
+0.03-1 s per buffer here, as much as a render. A ScratchBuffers holds one array per name and hands it
+back while the shape and dtype stay the same.
 """
 
 from __future__ import annotations
@@ -30,12 +30,6 @@ class ScratchBuffers:
         if array is None or array.shape != shape or array.dtype != dtype:
             self._arrays.pop(name, None)  # free the old one before allocating its replacement
             array = self._arrays[name] = np.empty(shape, dtype)
-        return array
-
-    def full(self, name: str, shape: tuple[int, ...], value, dtype: npt.DTypeLike) -> np.ndarray:
-        """array(name, shape, dtype) filled with value."""
-        array = self.array(name, shape, dtype)
-        array.fill(value)
         return array
 
     @property

@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv is None and args.command in ("label", "demo"):
         from flows.malloc_arenas import limit_malloc_arenas
 
-        limit_malloc_arenas()  # before any thread starts: memory stays flat over the photos
+        limit_malloc_arenas()  # before any thread starts, so that they all share two arenas
         atexit.register(_exit_without_teardown)  # first registered, so it runs after Prefect's exit hooks
     try:
         code = handler(args)

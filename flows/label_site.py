@@ -16,6 +16,7 @@ from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 from prefect.task_runners import ThreadPoolTaskRunner
 
+from bimlabel_core.atomic_files import write_bytes_atomically
 from bimlabel_core.categories import CategoryConfig, read_category_config
 from bimlabel_core.dataset_writer import DatasetSettings
 from bimlabel_core.ifc_model import IngestSettings
@@ -106,9 +107,7 @@ def label_observation(site_file: str, site_name: str, date: str, model_folder: s
         "unscheduled_elements": states["unscheduled"],
         "registration": json.loads((folder / "registration.json").read_text()),
     }
-    tmp = folder / ".manifest.json.tmp"
-    tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
-    tmp.replace(folder / "manifest.json")
+    write_bytes_atomically(folder / "manifest.json", (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
     return manifest
 
 

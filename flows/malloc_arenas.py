@@ -2,9 +2,9 @@
 
 glibc gives each thread that allocates an arena of its own (up to 8 per core). The photo threads
 allocate and free large buffers (PNG encodings, kernel work arrays), and memory freed in one arena is
-not reused by another: the labelling process grew by about 1.2 MB per photo (1.92 GB of peak memory
-for 130 photos, 2.24 GB for 1,300). With two arenas it stayed flat, and ran faster. MALLOC_ARENA_MAX
-does the same for processes started with it (Dask workers).
+not reused by another. Labelling 16 photos of 20 MP six times over on 4 threads, in-process, the
+resident memory grew by about 1.2 MB per photo with glibc's default; with two arenas it stayed flat
+and ran faster. MALLOC_ARENA_MAX does the same for processes started with it (Dask workers).
 """
 
 from __future__ import annotations

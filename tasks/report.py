@@ -8,6 +8,7 @@ from pathlib import Path
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
+from bimlabel_core.atomic_files import write_bytes_atomically
 from bimlabel_core.run_report import report_markdown
 
 
@@ -15,7 +16,6 @@ from bimlabel_core.run_report import report_markdown
 def write_visibility(model_folder: str, manifests: list[dict], site_out: str) -> list[dict]:
     """Per observation, in how many photos each built element is visible, and whether it was detected
     (the paper's Figure 9): report/visibility/ as Parquet, CSV, markdown and a bar chart."""
-
     from bimlabel_core.cache import read_cached_model
     from bimlabel_core.parquet_tables import read_parquet
     from bimlabel_core.visibility_report import (
@@ -58,9 +58,7 @@ def write_clashes(model_folder: str, manifests: list[dict], site_out: str) -> in
     writer.writeheader()
     writer.writerows(rows)
     for name, text in (("clashes.csv", buffer.getvalue()), ("clashes.md", clashes_markdown(rows))):
-        tmp = folder / f".{name}.tmp"
-        tmp.write_text(text)
-        tmp.replace(folder / name)
+        write_bytes_atomically(folder / name, text.encode())
     return len(rows)
 
 
@@ -70,9 +68,7 @@ def write_report(report: dict, site_out: str) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
     for name, text in (("run.json", json.dumps(report, indent=1, sort_keys=True) + "\n"),
                        ("run.md", report_markdown(report))):
-        tmp = folder / f".{name}.tmp"
-        tmp.write_text(text)
-        tmp.replace(folder / name)
+        write_bytes_atomically(folder / name, text.encode())
     try:
         from prefect.artifacts import create_markdown_artifact
 

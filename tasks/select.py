@@ -9,6 +9,7 @@ from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
 from bimlabel_core.as_built import read_as_built_csv
+from bimlabel_core.atomic_files import write_file_atomically
 from bimlabel_core.cache import read_cached_model
 from bimlabel_core.schedule import element_states, read_schedule_table
 
@@ -35,11 +36,7 @@ def select_elements(model_folder: str, schedule_table: str | None, as_built: str
     model = read_cached_model(Path(model_folder))
     states = element_states(model.column("global_id"), model.column("category"), dt.date.fromisoformat(date),
                             schedule, read_as_built_csv(as_built) if as_built else None)
-    path = Path(folder) / "states.parquet"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(".states.parquet.tmp")
-    pq.write_table(states.to_table(), tmp)
-    tmp.replace(path)
+    path = write_file_atomically(Path(folder) / "states.parquet", lambda tmp: pq.write_table(states.to_table(), tmp))
     get_run_logger().info("%s: %d elements exist, %d labelled, %d unscheduled", date, int(states.exists.sum()),
                           int(states.labelled.sum()), states.unscheduled)
     return {"states": str(path), "counts": dict(states.counts), "unscheduled": states.unscheduled}

@@ -2,6 +2,8 @@
 
 import json
 import shutil
+from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 import pytest
@@ -98,15 +100,17 @@ def _gcp_rows(shift_x_m):
         f"p{k},{a},{b},{c},{a + shift_x_m},{b},{c}\n" for k, (a, b, c) in enumerate(points))
 
 
-def test_a_changed_control_point_file_is_a_changed_input(lund_copy, tmp_path, reads):
+@pytest.mark.parametrize("spec", [{"gcp": "gcp.csv"}, MappingProxyType({"gcp": Path("gcp.csv")})],
+                         ids=["dict of str", "mapping of path"])  # every form registration_from_spec reads
+def test_a_changed_control_point_file_is_a_changed_input(lund_copy, tmp_path, reads, spec):
     gcp = tmp_path / "gcp.csv"
     gcp.write_text(_gcp_rows(1.0))
     folder = tmp_path / "obs"
-    pose_registration.observation_cameras(lund_copy, {"gcp": "gcp.csv"}, tmp_path, None, folder)
-    pose_registration.observation_cameras(lund_copy, {"gcp": "gcp.csv"}, tmp_path, None, folder)
+    pose_registration.observation_cameras(lund_copy, spec, tmp_path, None, folder)
+    pose_registration.observation_cameras(lund_copy, spec, tmp_path, None, folder)
     assert len(reads) == 1
     gcp.write_text(_gcp_rows(2.0))
-    pose_registration.observation_cameras(lund_copy, {"gcp": "gcp.csv"}, tmp_path, None, folder)
+    pose_registration.observation_cameras(lund_copy, spec, tmp_path, None, folder)
     assert len(reads) == 2
     world_from_sfm = json.loads((folder / "registration.json").read_text())["world_from_sfm"]
     assert world_from_sfm[0][3] == pytest.approx(2.0)

@@ -9,11 +9,11 @@ from tests.bimlabel_core.render_cases import CAMERAS, site_poses
 
 def test_an_array_is_handed_back_while_its_shape_and_dtype_stay_the_same():
     scratch = ScratchBuffers()
-    a = scratch.full("index", (4, 5), -1, np.int32)
-    assert (a == -1).all() and a.flags.c_contiguous
+    a = scratch.array("index", (4, 5), np.int32)
+    assert a.shape == (4, 5) and a.dtype == np.int32 and a.flags.c_contiguous
     a[:] = 7
-    b = scratch.full("index", (4, 5), -1, np.int32)
-    assert b is a and (b == -1).all()
+    b = scratch.array("index", (4, 5), np.int32)
+    assert b is a and (b == 7).all()  # the same memory, left as the last user left it
     assert scratch.array("index", (5, 4), np.int32) is not a
     assert scratch.array("index", (5, 4), np.int64).dtype == np.int64
     assert scratch.array("other", (5, 4), np.int64) is not scratch.array("index", (5, 4), np.int64)
