@@ -1,5 +1,7 @@
 """Fixed overhead of a run: a one-photo `bimlabel label`, without and with the local server, beside
-`python -c "import prefect"` and `bimlabel --help` in the same run (issue: fast start)."""
+`python -c "import prefect"` and `bimlabel --help` in the same run (issue: fast start); and what a
+rerun with nothing changed adds per 1,000 photos: a site of RERUN_PHOTOS small photos rerun beside
+the one-photo site, alternately, on the same server."""
 
 from __future__ import annotations
 
@@ -14,6 +16,9 @@ from pathlib import Path
 from bench.common import write_result
 from bimlabel_core.synth.demo_site import DemoSettings, make_demo_site
 
+RERUN_PHOTOS = 1000
+"""Photos of the rerun site: 480 x 320 copies of one JPEG (a rerun decodes none), 63 batches of 16."""
+
 
 def _seconds(command: list[str], env: dict, repeat: int) -> float:
     times = []
@@ -22,6 +27,42 @@ def _seconds(command: list[str], env: dict, repeat: int) -> float:
         subprocess.run(command, env=env, check=True, capture_output=True, timeout=600)
         times.append(time.perf_counter() - start)
     return statistics.median(times)
+
+
+def _rerun_site(folder: Path, photos: int) -> Path:
+    """A local site of `photos` photos around a ~10k-triangle frame model, everything due."""
+    import numpy as np
+
+    from bench.pipeline_site import (
+        SiteSpec,
+        camera_of,
+        copy_photos,
+        facade_orbit,
+        write_dense_model,
+        write_jpeg,
+        write_reconstruction,
+        write_site_file,
+    )
+
+    spec = SiteSpec(photos=photos, width=480, height=320, target_triangles=10_000,
+                    camera_params=(320.0, 320.0, 240.0, 160.0, -0.02, 0.01, 0.0002, -0.0001))
+    model = folder / "model" / "frame.ifc"
+    bbox = np.array(write_dense_model(model, spec)["bbox_m"])
+    names = [f"IMG_{k:05d}.jpg" for k in range(photos)]
+    jpeg = folder / "source.jpg"
+    write_jpeg(jpeg, spec)
+    copy_photos(jpeg, folder / "photos", names)
+    sparse = write_reconstruction(folder / "sparse", camera_of(spec), names, facade_orbit(bbox, spec))
+    return write_site_file(folder, "rerun", model, str(folder / "photos"), sparse, "nobody", "UNUSED")
+
+
+def _alternating(commands: dict[str, list[str]], env: dict, repeat: int) -> dict[str, float]:
+    """Median wall time of each command, the commands run in turn `repeat` times (same load for all)."""
+    times: dict[str, list[float]] = {key: [] for key in commands}
+    for _ in range(repeat):
+        for key, command in commands.items():
+            times[key].append(_seconds(command, env, 1))
+    return {key: statistics.median(values) for key, values in times.items()}
 
 
 def bench_startup(quick: bool = False) -> Path:
@@ -42,12 +83,22 @@ def bench_startup(quick: bool = False) -> Path:
             "dry_run_s": _seconds([*cli, "label", str(site), "--dry-run"], env, repeat),
             "label_one_photo_no_server_s": _seconds(label, env, repeat),
         }
+        many = _rerun_site(folder / "rerun-site", RERUN_PHOTOS)
+        rerun = [*cli, "label", str(many), "--out", str(folder / "out"), "--quiet"]
+        start = time.perf_counter()
+        subprocess.run(rerun, env=env, check=True, capture_output=True, timeout=1800)
+        rows["rerun_site_first_run_s"] = time.perf_counter() - start
         subprocess.run([*cli, "server", "start", "--port", "14321"], env=env, check=True, capture_output=True,
                        timeout=300)
         try:
             rows["label_one_photo_with_server_s"] = _seconds(label, env, repeat)
+            both = _alternating({"one": label, "many": rerun}, env, repeat)
         finally:
             subprocess.run([*cli, "server", "stop"], env=env, capture_output=True, timeout=60)
-    goals = {"label_one_photo_no_server_s": 5.0, "label_one_photo_with_server_s": 2.0, "help_s": 0.5}
-    return write_result("startup", {"startup": rows, "goals_s": goals,
+    rows[f"rerun_{RERUN_PHOTOS}_photos_with_server_s"] = both["many"]
+    rows["rerun_one_photo_beside_it_s"] = both["one"]
+    rows["rerun_added_per_1000_photos_s"] = (both["many"] - both["one"]) * 1000 / (RERUN_PHOTOS - 1)
+    goals = {"label_one_photo_no_server_s": 5.0, "label_one_photo_with_server_s": 2.0, "help_s": 0.5,
+             "rerun_added_per_1000_photos_s": 1.0}
+    return write_result("startup", {"startup": rows, "goals_s": goals, "rerun_photos": RERUN_PHOTOS,
                                     "meets": {k: rows[k] <= v for k, v in goals.items()}})

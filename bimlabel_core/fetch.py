@@ -19,6 +19,7 @@ import errno
 import logging
 import os
 import posixpath
+import stat
 import threading
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -191,7 +192,7 @@ def iter_fetch(files: Iterable[RemoteFile], url: str, dest_dir: str | os.PathLik
     pending: list[RemoteFile] = []
     for file in files:
         target = dest_dir / file.name
-        if target.is_file() and target.stat().st_size == file.size:
+        if is_fetched(file, dest_dir):
             yield FetchResult(file.name, target, "skipped")
         else:
             pending.append(file)
@@ -210,6 +211,16 @@ def iter_fetch(files: Iterable[RemoteFile], url: str, dest_dir: str | os.PathLik
     finally:
         connector.stop.set()
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def is_fetched(file: RemoteFile, dest_dir: str | os.PathLike[str]) -> bool:
+    """The file is in dest_dir with the listed size (downloads land under a temporary name, then are
+    renamed, so such a file is complete)."""
+    try:
+        found = (Path(dest_dir) / file.name).stat()
+    except OSError:
+        return False
+    return stat.S_ISREG(found.st_mode) and found.st_size == file.size
 
 
 def fetch_files(files: Iterable[RemoteFile], url: str, dest_dir: str | os.PathLike[str],

@@ -52,6 +52,10 @@ class LabelJob:
             "states": file_digest([self.states_path]), "cameras": self._camera_rows(),
         })
 
+    def batch_folder(self, batches_dir: str | Path) -> Path:
+        """Where this batch's output lives in the cache: named by its cache key."""
+        return Path(batches_dir) / self.cache_key()[:32]
+
     def _camera_rows(self) -> list:
         wanted = set(self.image_names)
         return [row for name, row in _camera_rows_by_name(self.cameras_path).items() if name in wanted]

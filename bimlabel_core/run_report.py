@@ -29,16 +29,14 @@ def report_markdown(report: dict) -> str:
 def clash_rows(manifests: list[dict], global_ids: list[str], source_files: list[str]) -> list[dict]:
     """Elements whose surfaces tie along rays (within the tie tolerance: modelled twice, or coincident
     faces), from the sample photos of each observation: who won, who lost, pixels and photos."""
-    import json
-    from pathlib import Path
+    from bimlabel_core.batch_summary import read_batch_summary
 
     file_of = dict(zip(global_ids, source_files, strict=True))
     pairs: dict[tuple[str, str, str], list[int]] = {}
     for manifest in manifests:
         for folder in manifest["batches"]:
-            records = json.loads((Path(folder) / "records.json").read_text())
-            for record in records["images"]:
-                for winner, loser, pixels in record.get("ties", []):
+            for ties in read_batch_summary(folder)["ties"].values():
+                for winner, loser, pixels in ties:
                     entry = pairs.setdefault((manifest["date"], winner, loser), [0, 0])
                     entry[0] += pixels
                     entry[1] += 1

@@ -212,13 +212,11 @@ def observation_visibility(observation: str, global_ids: Sequence[str], ifc_clas
                            ) -> VisibilityReport:
     """The report of one labelled observation, from its element states (exists, reason) and the
     visible pixel counts its batches recorded per photo."""
-    import json
+    from bimlabel_core.batch_summary import read_batch_summary
 
     visible: dict[str, dict[str, int]] = {}
     for folder in batch_folders:
-        records = json.loads((Path(folder) / "records.json").read_text())
-        for record in records["images"]:
-            visible[record["name"]] = record["visible_px"]
+        visible.update(read_batch_summary(folder)["visible_px"])
     built = np.asarray(states.column("exists").to_numpy(zero_copy_only=False), bool)
     detected = np.array([r == "detected" for r in states.column("reason").to_pylist()], bool)
     return visibility_report(observation, global_ids, built, detected, visible, ifc_classes, categories)

@@ -17,18 +17,20 @@ from prefect.cache_policies import NO_CACHE
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from bimlabel_core.atomic_files import write_bytes_atomically
+from bimlabel_core.batch_summary import is_labelled_batch
 from bimlabel_core.categories import CategoryConfig, read_category_config
 from bimlabel_core.dataset_writer import DatasetSettings
+from bimlabel_core.fetch import is_fetched
 from bimlabel_core.ifc_model import IngestSettings
 from bimlabel_core.label_job import LabelJob
-from bimlabel_core.schedule import load_schedule, write_schedule_table
+from bimlabel_core.schedule_cache import schedule_table
 from bimlabel_core.site import COMPUTED, is_url, read_site
 from flows.plain_parameters import plain_parameter_flow
 from flows.task_runners import DASK_WORKERS, THREAD_WORKERS, task_runner_for
 from tasks.fetch import fetch_photos, list_photos, local_input
 from tasks.model import load_model_folder
 from tasks.poses import observation_cameras
-from tasks.render import label_batch
+from tasks.render import cached_batches, label_batch
 from tasks.report import write_clashes, write_report, write_visibility
 from tasks.select import computed_as_built, select_elements
 from tasks.write import write_site_dataset
@@ -48,10 +50,11 @@ def _progress(futures: list, label: str):
 
 
 @task(cache_policy=NO_CACHE, task_run_name="schedule")
-def site_schedule(schedule_path: str | None, ifc_paths: list[str], cache_dir: str) -> str | None:
-    """The site's schedule as Parquet in the cache (None: no schedule, everything is due)."""
-    schedule = load_schedule(schedule_path, ifc_paths)
-    return None if schedule is None else str(write_schedule_table(schedule, Path(cache_dir) / "schedule.parquet"))
+def site_schedule(schedule_path: str | None, ifc_paths: list[str], model_folder: str, cache_dir: str) -> str | None:
+    """The site's schedule as Parquet in the cache (None: no schedule, everything is due); the model
+    folder's name, a digest of the IFC files, keys a schedule read from their 4D data."""
+    table = schedule_table(schedule_path, ifc_paths, Path(model_folder).name, cache_dir)
+    return None if table is None else str(table)
 
 
 @plain_parameter_flow(name="label-observation", flow_run_name="{site_name}-{date}",
@@ -83,20 +86,29 @@ def label_observation(site_file: str, site_name: str, date: str, model_folder: s
     images_dir = str(cache / "images" / date) if remote else observation.images
     step = max(1, len(names) // OVERLAYS_PER_OBSERVATION)
     overlays = set(names[::step][:OVERLAYS_PER_OBSERVATION])
-    futures = []
+    batches_dir = cache / "batches"
+    slots = []  # per batch, in order: the folder an earlier run labelled it into, or its label task
     for start in range(0, len(names), batch_size):
         batch = names[start:start + batch_size]
         batch_name = f"{site_name}-{date}-{start // batch_size:04d}"
-        fetched = fetch_photos.submit([listed[n] for n in batch], observation.images, site, images_dir,
-                                      batch_name) if remote else None
         job = LabelJob(model_folder=model_folder, states_path=states["states"], cameras_path=cameras["cameras"],
                        image_names=tuple(batch), images_dir=images_dir, observation_date=date, site=site_name,
                        categories=categories, backend=backend, min_visible_px=site.labels.min_visible_px,
                        min_visib_fract=site.labels.min_visib_fract,
                        overlay_names=tuple(n for n in batch if n in overlays), crops=site.labels.crops,
                        prefer=site.render.prefer, tie_tolerance_m=site.render.tie_tolerance_m)
-        futures.append(label_batch.submit(job, str(cache / "batches"), batch_name, fetched))
-    results = [f.result() for f in _progress(futures, f"{site_name} {date}")]
+        labelled_before = job.batch_folder(batches_dir)
+        if is_labelled_batch(labelled_before) and (not remote or all(is_fetched(listed[n], images_dir) for n in batch)):
+            slots.append(str(labelled_before))  # nothing to fetch or render: no tasks of its own
+            continue
+        fetched = fetch_photos.submit([listed[n] for n in batch], observation.images, site, images_dir,
+                                      batch_name) if remote else None
+        slots.append(label_batch.submit(job, str(batches_dir), batch_name, fetched))
+    cached = [slot for slot in slots if isinstance(slot, str)]
+    earlier = iter(cached_batches(cached, f"{site_name}-{date}") if cached else [])
+    labelled = iter([f.result() for f in _progress([s for s in slots if not isinstance(s, str)],
+                                                    f"{site_name} {date}")])
+    results = [next(earlier) if isinstance(slot, str) else next(labelled) for slot in slots]
     manifest = {
         "date": date, "images_dir": images_dir, "batches": [r["folder"] for r in results],
         "photos": len(posed), "labelled_photos": sum(r["images"] for r in results),
@@ -127,7 +139,7 @@ def label_site(site_file: str, out: str = "out", dates: list[str] | None = None,
     ifc_paths = [local_input(p, site, cache, Path(p).name) for p in site.ifc]
     model_folder = load_model_folder(ifc_paths, IngestSettings(categories=config), str(cache / "models"))
     schedule_path = local_input(site.schedule, site, cache, "schedule.csv") if site.schedule else None
-    schedule = site_schedule(schedule_path, ifc_paths, str(cache))
+    schedule = site_schedule(schedule_path, ifc_paths, model_folder, str(cache))
     backend = backend or site.render.backend
     batch_size = batch_size or site.render.batch_size
     with task_runner_for(runner, dask_address, dask_workers) as task_runner:

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
+from bimlabel_core.batch_summary import is_labelled_batch, read_batch_summary
 from bimlabel_core.label_job import LabelJob
 
 
@@ -18,18 +18,31 @@ def label_batch(job: LabelJob, batches_dir: str, batch_name: str, fetched: dict 
     failed_fetch = dict(map(tuple, (fetched or {}).get("failed", [])))
     if failed_fetch:
         job = LabelJob(**{**job.__dict__, "image_names": tuple(n for n in job.image_names if n not in failed_fetch)})
-    folder = Path(batches_dir) / job.cache_key()[:32]
-    if (folder / "records.json").is_file():
-        records = json.loads((folder / "records.json").read_text())
-        cached = True
-    else:
+    folder = job.batch_folder(batches_dir)
+    cached = is_labelled_batch(folder)
+    if not cached:
         from bimlabel_core.label_batch import run_label_job  # numba, OpenCV: not needed for a cached batch
 
-        records = run_label_job(job, folder)
-        cached = False
-    failed = records["failed"] + [[n, f"fetch failed: {r}"] for n, r in sorted(failed_fetch.items())]
-    labels = sum(len(r["labels"]) for r in records["images"])
-    get_run_logger().info("%s: %d photos, %d labels, %d failed%s", batch_name, len(records["images"]), labels,
-                          len(failed), " (cached)" if cached else "")
-    return {"folder": str(folder), "images": len(records["images"]), "labels": labels, "failed": failed,
+        run_label_job(job, folder)
+    result = batch_result(folder, cached, failed_fetch)
+    get_run_logger().info("%s: %d photos, %d labels, %d failed%s", batch_name, result["images"], result["labels"],
+                          len(result["failed"]), " (cached)" if cached else "")
+    return result
+
+
+@task(cache_policy=NO_CACHE, task_run_name="cached-batches-{observation}")
+def cached_batches(folders: list[str], observation: str) -> list[dict]:
+    """Batches an earlier run labelled from the same inputs (the flow found them): their results,
+    read from their summaries, in one task rather than one each."""
+    results = [batch_result(Path(folder), True) for folder in folders]
+    get_run_logger().info("%s: %d batches cached (%d photos, %d labels)", observation, len(results),
+                          sum(r["images"] for r in results), sum(r["labels"] for r in results))
+    return results
+
+
+def batch_result(folder: Path, cached: bool, failed_fetch: dict[str, str] | None = None) -> dict:
+    """What the observation's manifest keeps of a batch: its folder, counts and failures."""
+    summary = read_batch_summary(folder)
+    failed = summary["failed"] + [[n, f"fetch failed: {r}"] for n, r in sorted((failed_fetch or {}).items())]
+    return {"folder": str(folder), "images": summary["images"], "labels": summary["labels"], "failed": failed,
             "cached": cached}

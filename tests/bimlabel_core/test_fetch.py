@@ -15,6 +15,7 @@ from bimlabel_core.fetch import (
     LocalWriteError,
     RemoteFile,
     fetch_files,
+    is_fetched,
     iter_fetch,
     list_images,
     storage_options_for,
@@ -82,6 +83,16 @@ def test_a_truncated_local_copy_is_fetched_again(tmp_path):
     report = fetch_files(list_images(str(tmp_path / "src")), str(tmp_path / "src"), tmp_path / "dest")
     assert report.fetched == tuple(sorted(photos))
     _assert_same_files(tmp_path / "dest", photos)
+
+
+def test_is_fetched_wants_a_file_of_the_listed_size(tmp_path):
+    (tmp_path / "a.jpg").write_bytes(b"12345")
+    (tmp_path / "b.jpg").mkdir()
+    assert is_fetched(RemoteFile("a.jpg", 5), tmp_path)
+    assert not is_fetched(RemoteFile("a.jpg", 6), tmp_path)  # truncated or replaced on the server
+    assert not is_fetched(RemoteFile("b.jpg", (tmp_path / "b.jpg").stat().st_size), tmp_path)  # a folder
+    assert not is_fetched(RemoteFile("c.jpg", 5), tmp_path)
+    assert not is_fetched(RemoteFile("a.jpg", 5), tmp_path / "nowhere")
 
 
 def test_a_missing_local_file_fails_alone(tmp_path):

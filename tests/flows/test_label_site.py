@@ -110,6 +110,31 @@ def test_a_rerun_keeps_the_dataset_in_place_unless_its_inputs_changed(clean_run,
     assert sum(len(v) for v in names.values()) == 16 and len(set().union(*names.values())) == 16
 
 
+def test_a_rerun_reads_the_batch_summaries_not_the_masks(clean_run, truth_site, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(clean_run[0], out)
+    site_out = out / "demo_truth"
+
+    def outputs() -> dict:
+        report = site_out / "report"
+        return {"dataset": tree_digest(site_out / "dataset"), "clashes": (report / "clashes.csv").read_bytes(),
+                "visibility": tree_digest(report / "visibility")}
+
+    before = outputs()
+    first = json.loads((site_out / "report" / "run.json").read_text())
+    records = sorted((site_out / "cache" / "batches").glob("*/records.json"))
+    assert len(records) == 2
+    for path in records:  # only a dataset written anew reads the masks
+        path.write_text("{not json")
+    result = bimlabel("label", truth_site, "--out", out, "--quiet")
+    assert result.returncode == 0, result.stderr
+    assert outputs() == before
+    report = json.loads((site_out / "report" / "run.json").read_text())
+    assert report["visibility"] == first["visibility"] and report["dataset"] == first["dataset"]
+    assert [(o["labelled_photos"], o["labels"], o["failed"]) for o in report["observations"]] == \
+        [(o["labelled_photos"], o["labels"], o["failed"]) for o in first["observations"]]
+
+
 def test_a_corrupt_photo_fails_alone_with_exit_code_1(truth_site, tmp_path):
     site_dir = tmp_path / "site"
     shutil.copytree(truth_site.parent, site_dir)
@@ -174,6 +199,17 @@ def test_photos_on_smb_give_the_same_dataset_and_the_password_leaks_nowhere(clea
     for path in out.rglob("*"):
         if path.is_file() and path.suffix in (".json", ".md", ".toml", ".csv", ".txt", ".parquet"):
             assert smb_server.password.encode() not in path.read_bytes(), path
+    # a rerun fetches no photo of a batch labelled before, unless it is gone from the photo cache:
+    # a dataset rebuilt with another split links every photo
+    gone = sorted((out / "demo_truth" / "cache" / "images").rglob("*.jpg"))[3]
+    gone.unlink()
+    rerun = bimlabel("label", site, "--out", out, "--quiet", "--seed", "7",
+                     env={"BIMLABEL_SMB_PASSWORD": smb_server.password})
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    assert gone.is_file()
+    report = json.loads((out / "demo_truth" / "report" / "run.json").read_text())
+    assert sum(o["labelled_photos"] for o in report["observations"]) == 16
+    assert all(o["cached_batches"] == o["batches"] and not o["failed"] for o in report["observations"])
 
 
 def test_a_wrong_smb_password_is_one_line_and_exit_2(truth_site, smb_server, tmp_path):
