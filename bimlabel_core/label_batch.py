@@ -1,8 +1,8 @@
 """Label a batch of photos of one observation: render, extract labels, write PNGs, crops, overlays.
 
 A batch is described by a LabelJob (bimlabel_core.label_job); its output is a folder written
-atomically: records.json plus per-photo PNGs, so a rerun with the same inputs reads the folder instead
-of rendering.
+atomically: records.json, its summary (bimlabel_core.batch_summary) and per-photo PNGs, so a rerun with
+the same inputs reads the folder instead of rendering.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bimlabel_core.batch_summary import RECORDS_FILE, SUMMARY_FILE, summary_bytes
 from bimlabel_core.cache import file_digest, read_cached_model, write_atomically
 from bimlabel_core.coco import LabelFilter
 from bimlabel_core.dataset import write_crops, write_instance_png, write_overlay_jpg, write_semantic_png
@@ -21,6 +22,7 @@ from bimlabel_core.image_header import image_size, read_photo
 from bimlabel_core.kernel_threads import photo_compute_slot
 from bimlabel_core.label_job import LabelJob, posed_images_by_name
 from bimlabel_core.labels import extract_labels
+from bimlabel_core.malloc_heap import release_free_heap
 from bimlabel_core.parquet_tables import read_parquet
 from bimlabel_core.render.base import Scene, file_priority, get_renderer
 from bimlabel_core.scratch_buffers import ScratchBuffers
@@ -97,7 +99,9 @@ def run_label_job(job: LabelJob, out_folder: Path) -> dict:
                 records["failed"].append([name, str(exc)])
             finally:
                 _PHOTO_SLOTS.put(scratch)
-        (tmp / "records.json").write_text(json.dumps(records, sort_keys=True, separators=(",", ":")))
+                release_free_heap()  # what the photo's buffers left free in the heap (malloc_heap)
+        (tmp / RECORDS_FILE).write_text(json.dumps(records, sort_keys=True, separators=(",", ":")))
+        (tmp / SUMMARY_FILE).write_bytes(summary_bytes(records))
 
     write_atomically(out_folder, write)
     return records

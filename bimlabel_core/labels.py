@@ -280,18 +280,27 @@ def decode_box(label_or_rle: ElementLabel | RleDict) -> tuple[npt.NDArray[np.uin
 
 
 def _bbox_from_counts(counts: npt.NDArray[np.int64], h: int) -> tuple[int, int, int, int]:
-    ends = np.cumsum(counts)
-    starts = ends - counts
-    ones = (np.arange(counts.size) % 2 == 1) & (counts > 0)
-    if not ones.any():
+    """(x0, y0, w, h) of the foreground runs (column-major, odd entries), (0, 0, 0, 0) when empty."""
+    x0, y0, w, bh = _bbox_of_runs(np.asarray(counts, np.int64), int(h))
+    return int(x0), int(y0), int(w), int(bh)
+
+
+@numba.njit(cache=True, nogil=True)
+def _bbox_of_runs(counts, h):
+    x0, y0, x1, y1 = -1, h, -1, -1
+    pos = 0
+    for k in range(counts.size):
+        n = counts[k]
+        if k % 2 == 1 and n > 0:
+            a, b = pos, pos + n - 1  # first and last pixel of the run
+            xa, xb = a // h, b // h
+            ya, yb = (a % h, b % h) if xa == xb else (0, h - 1)  # a run over a column break spans all rows
+            x0 = xa if x0 < 0 else min(x0, xa)
+            x1, y0, y1 = max(x1, xb), min(y0, ya), max(y1, yb)
+        pos += n
+    if x0 < 0:
         return 0, 0, 0, 0
-    a, b = starts[ones], ends[ones] - 1
-    xa, xb = a // h, b // h
-    cross = xa != xb
-    ya = np.where(cross, 0, a % h)
-    yb = np.where(cross, h - 1, b % h)
-    x0, y0 = int(xa.min()), int(ya.min())
-    return x0, y0, int(xb.max()) - x0 + 1, int(yb.max()) - y0 + 1
+    return x0, y0, x1 - x0 + 1, y1 - y0 + 1
 
 
 def _as_box(obj: ElementLabel | RleDict | npt.NDArray[np.bool_]) -> tuple[npt.NDArray[np.uint8], int, int]:
@@ -362,12 +371,44 @@ def convex_hull(label_or_mask_rle: ElementLabel | RleDict | npt.NDArray[np.bool_
         top = crop.argmax(axis=0) + y0
         bottom = np.where(crop.any(axis=0), crop.shape[0] - crop[::-1].argmax(axis=0) + y0, top)
     cols = np.flatnonzero(bottom > top)
-    top, bottom = top[cols], bottom[cols]
-    cols = cols + x0
-    xs = np.concatenate([cols, cols + 1, cols, cols + 1])
-    ys = np.concatenate([top, top, bottom, bottom])
-    hull = cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32))
+    hull = cv2.convexHull(_hull_candidates(cols + x0, top[cols].astype(np.int64), bottom[cols].astype(np.int64)))
     return [float(v) for v in hull.reshape(-1)]
+
+
+@numba.njit(cache=True, nogil=True)
+def _hull_candidates(cols, top, bottom):
+    """The pixel corners of columns `cols` (ascending, each with rows top..bottom-1) that can be vertices
+    of their convex hull, (k, 2) int32 x, y: the convex chain over the highest corner at each x and the
+    one under the lowest. The hull of these is the hull of all 4 corners of every column (OpenCV
+    gives the same polygon for both), from O(columns) points instead of 4 per column."""
+    n = cols.size
+    xs = np.empty(2 * n, np.int64)
+    high = np.empty(2 * n, np.int64)  # smallest y (image rows grow downwards)
+    low = np.empty(2 * n, np.int64)
+    m = 0
+    for k in range(n):
+        for x in (cols[k], cols[k] + 1):  # the column's left and right edges
+            if m > 0 and xs[m - 1] == x:
+                high[m - 1] = min(high[m - 1], top[k])
+                low[m - 1] = max(low[m - 1], bottom[k])
+            else:
+                xs[m], high[m], low[m] = x, top[k], bottom[k]
+                m += 1
+    out = np.empty((2 * m, 2), np.int32)
+    count = 0
+    for ys, sign in ((high, 1), (low, -1)):  # monotone chains (Andrew): convex towards the outside
+        start = count
+        for i in range(m):
+            while count - start >= 2:
+                ox, oy = out[count - 2, 0], out[count - 2, 1]
+                ax, ay = out[count - 1, 0], out[count - 1, 1]
+                cross = (ax - ox) * (ys[i] - oy) - (ay - oy) * (xs[i] - ox)
+                if sign * cross > 0:
+                    break
+                count -= 1
+            out[count, 0], out[count, 1] = xs[i], ys[i]
+            count += 1
+    return out[:count]
 
 
 def polygons(label_or_mask_rle: ElementLabel | RleDict | npt.NDArray[np.bool_], min_points: int = 3,

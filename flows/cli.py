@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     handler = {"inspect": _inspect, "label": _label, "validate": _validate, "demo": _demo,
                "server": _server}[args.command]
     if argv is None and args.command in ("label", "demo"):
-        from flows.malloc_arenas import limit_malloc_arenas
+        from bimlabel_core.malloc_heap import limit_malloc_arenas
 
         limit_malloc_arenas()  # before any thread starts, so that they all share two arenas
         atexit.register(_exit_without_teardown)  # first registered, so it runs after Prefect's exit hooks

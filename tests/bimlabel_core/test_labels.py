@@ -181,6 +181,27 @@ def test_the_convex_hull_encloses_every_pixel_and_accepts_masks_and_rles():
         assert inside[mask].all()
 
 
+@pytest.mark.parametrize("density, dilate", [(0.05, False), (0.5, False), (0.95, False), (0.3, True)])
+def test_the_convex_hull_is_the_hull_of_every_pixel_corner(density, dilate):
+    """The hull works from a few candidate corners per column; the reference hulls all four corners
+    of every pixel, vertex for vertex in OpenCV's order."""
+    import cv2
+
+    rng = np.random.default_rng(int(density * 100) + dilate)
+    for _ in range(150):
+        h, w = (int(v) for v in rng.integers(1, 40, 2))
+        mask = rng.random((h, w)) < density
+        if dilate:
+            mask = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        if not mask.any():
+            continue
+        ys, xs = np.nonzero(mask)
+        corners = np.concatenate([np.stack([xs + dx, ys + dy], axis=1) for dx in (0, 1) for dy in (0, 1)])
+        reference = [float(v) for v in cv2.convexHull(corners.astype(np.int32)).reshape(-1)]
+        assert lab.convex_hull(mask) == reference
+        assert lab.convex_hull(_rle_str(mask)) == reference
+
+
 def _rle_str(mask: np.ndarray) -> dict:
     rle = _coco_rle(mask)
     return {"size": rle["size"], "counts": rle["counts"].decode("ascii")}
