@@ -256,9 +256,12 @@ class TreeMemory:
     """Polls /proc for a process and all its descendants: the largest sum of their VmRSS (the tree's
     peak, sampled every interval_s) and each process's own VmHWM (exact) as last seen."""
 
-    def __init__(self, pid: int, interval_s: float = 0.2):
-        self.pid, self.interval_s = pid, interval_s
+    def __init__(self, pid: int, interval_s: float = 0.2, window_s: float = 10.0):
+        self.pid, self.interval_s, self.window_s = pid, interval_s, window_s
         self.peak_sum_kb = 0
+        self.windows: list[list[int]] = []
+        """Per window_s of the run: [smallest, largest] tree RSS sampled in it, kB (memory over time)."""
+        self._started = time.monotonic()
         self.hwm_kb: dict[int, tuple[str, int]] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._poll, daemon=True)
@@ -281,6 +284,10 @@ class TreeMemory:
                 self.hwm_kb[pid] = (status.get("Name", "?"), max(status.get("VmHWM", 0),
                                                                  self.hwm_kb.get(pid, ("", 0))[1]))
             self.peak_sum_kb = max(self.peak_sum_kb, total)
+            window = int((time.monotonic() - self._started) // self.window_s)
+            while len(self.windows) <= window:
+                self.windows.append([total, total])
+            self.windows[window] = [min(self.windows[window][0], total), max(self.windows[window][1], total)]
             self._stop.wait(self.interval_s)
 
     def figures(self) -> dict:
@@ -288,7 +295,9 @@ class TreeMemory:
         others = sorted(((name, kb) for pid, (name, kb) in self.hwm_kb.items() if pid != self.pid),
                         key=lambda item: -item[1])
         return {"peak_tree_rss_mb": round(self.peak_sum_kb / 1024, 1), "peak_cli_hwm_mb": round(main / 1024, 1),
-                "peak_children_hwm_mb": {f"{name}#{k}": round(kb / 1024, 1) for k, (name, kb) in enumerate(others[:4])}}
+                "peak_children_hwm_mb": {f"{name}#{k}": round(kb / 1024, 1) for k, (name, kb) in enumerate(others[:4])},
+                f"tree_rss_mb_min_max_per_{self.window_s:g}s": [[round(a / 1024), round(b / 1024)]
+                                                               for a, b in self.windows]}
 
 
 def _descendants(root: int) -> list[int]:

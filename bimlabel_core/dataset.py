@@ -284,6 +284,10 @@ def write_crops(image_bgr_or_path: npt.NDArray[np.uint8] | str | Path, labels: S
 
 # --- summary ----------------------------------------------------------------------------------------
 
+SUMMARY_FIELDS = ("image_id", "category_id", "area", "visib_fract")
+"""The annotation fields dataset_summary reads."""
+
+
 def dataset_summary(coco_by_split: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """Counts of a written dataset: per split, images and labels; per category and split, labels and
     images showing it; COCO area ranges; histograms of sqrt(area) (edges SIDE_EDGES_PX) and

@@ -44,7 +44,7 @@ def write_dataset(site: str, observations: list[dict], settings: DatasetSettings
         return current
     # imported here: a rerun with nothing changed (above) needs neither numba nor pycocotools
     from bimlabel_core.coco import annotation_record, category_records, image_record, write_coco
-    from bimlabel_core.dataset import assign_splits, dataset_summary, place_image, summary_markdown
+    from bimlabel_core.dataset import SUMMARY_FIELDS, assign_splits, dataset_summary, place_image, summary_markdown
     from bimlabel_core.labels import ElementLabel
 
     entries = []
@@ -90,12 +90,16 @@ def write_dataset(site: str, observations: list[dict], settings: DatasetSettings
             prefix = stem.replace("/", "__") + "_"
             for crop in sorted(crop_root.glob(f"*/{prefix}*.jpg")):
                 place_image(crop, crops / crop.parent.name / f"{date}_{crop.name}")
+    del entries  # the records; the annotations hold what they need of them
     documents = {}
     for split in SPLITS:
         path = dataset / "annotations" / f"instances_{split}.json"
         write_coco(path, images[split], annotations[split], categories,
                    info={"description": f"bimlabel dataset of site {site}", "site": site})
-        documents[split] = json.loads(path.read_text())
+        # what the summary counts, without the masks (not the file read back: a second copy of them)
+        documents[split] = {"images": images[split], "categories": categories,
+                            "annotations": [{k: a[k] for k in SUMMARY_FIELDS} for a in annotations[split]]}
+        annotations[split] = []
     summary = dataset_summary(documents)
     (dataset / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
     (dataset / "summary.md").write_text(summary_markdown(summary))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import queue
+import sys
 import threading
 from pathlib import Path
 
@@ -37,13 +38,29 @@ PHOTOS_IN_FLIGHT = 2
 """Photos in flight per process, whatever the number of batch threads: two keep the cores busy (on two
 cores each renders on its own core; on more, one renders while the other writes its PNGs); more would
 only hold more full-size buffers (kernel_threads.photo_compute_slot)."""
+_SCRATCH = tuple(ScratchBuffers() for _ in range(PHOTOS_IN_FLIGHT))
 _PHOTO_SLOTS: queue.Queue[ScratchBuffers] = queue.Queue()
-for _ in range(PHOTOS_IN_FLIGHT):
-    _PHOTO_SLOTS.put(ScratchBuffers())  # a photo in flight holds one; its buffers serve the next photo
+for _scratch in _SCRATCH:
+    _PHOTO_SLOTS.put(_scratch)  # a photo in flight holds one; its buffers serve the next photo
 _DECODE_SLOT = threading.Lock()
 """One photo decoded (overlay, crops) at a time per process: a 20 MP photo is 60 MB as pixels."""
 _MODELS: dict[str, object] = {}
 _RENDERERS: dict[tuple, object] = {}
+
+
+def release_photo_memory() -> None:
+    """Forget the models, renderers, camera ray tables and photo buffers this process keeps between
+    batches, and give the freed heap back: for when no batch is running and none is about to (after a
+    run's last batch, before the dataset is written). About 800 MB for a 20 MP distorted camera."""
+    with _LOCK:
+        _MODELS.clear()
+        _RENDERERS.clear()
+    for scratch in _SCRATCH:
+        scratch.clear()
+    zbuffer = sys.modules.get("bimlabel_core.render.numba_zbuffer")  # the backend that keeps ray tables
+    if zbuffer is not None:
+        zbuffer.forget_cameras()
+    release_free_heap()
 
 
 def _model(folder: str):

@@ -32,6 +32,10 @@ class ScratchBuffers:
             array = self._arrays[name] = np.empty(shape, dtype)
         return array
 
+    def clear(self) -> None:
+        """Let go of every array (the next request allocates anew)."""
+        self._arrays.clear()
+
     @property
     def nbytes(self) -> int:
         return sum(a.nbytes for a in self._arrays.values())

@@ -30,7 +30,7 @@ from flows.task_runners import DASK_WORKERS, THREAD_WORKERS, task_runner_for
 from tasks.fetch import fetch_photos, list_photos, local_input
 from tasks.model import load_model_folder
 from tasks.poses import observation_cameras
-from tasks.render import cached_batches, label_batch
+from tasks.render import cached_batches, label_batch, release_labelling_memory
 from tasks.report import write_clashes, write_report, write_visibility
 from tasks.select import computed_as_built, select_elements
 from tasks.write import write_site_dataset
@@ -148,6 +148,7 @@ def label_site(site_file: str, out: str = "out", dates: list[str] | None = None,
             date = observation.date.isoformat()
             observe(str(site.path), site.name, date, model_folder, config.categories, schedule, ifc_paths,
                     str(site_out), backend, batch_size)
+    release_labelling_memory()  # the photo buffers and ray tables, before the dataset's records load
     manifests = []
     for observation in site.observations:
         path = cache / "observations" / observation.date.isoformat() / "manifest.json"

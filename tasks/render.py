@@ -40,6 +40,16 @@ def cached_batches(folders: list[str], observation: str) -> list[dict]:
     return results
 
 
+def release_labelling_memory() -> None:
+    """What this process keeps between photo batches (bimlabel_core.label_batch.release_photo_memory),
+    when it labelled any: called after the last batch, so that writing the dataset does not come on
+    top of it. A run that labelled nothing here (a rerun, Dask workers) never loads the labelling code."""
+    import sys
+
+    if "bimlabel_core.label_batch" in sys.modules:
+        sys.modules["bimlabel_core.label_batch"].release_photo_memory()
+
+
 def batch_result(folder: Path, cached: bool, failed_fetch: dict[str, str] | None = None) -> dict:
     """What the observation's manifest keeps of a batch: its folder, counts and failures."""
     summary = read_batch_summary(folder)

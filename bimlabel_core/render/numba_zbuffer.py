@@ -274,6 +274,12 @@ _RAYS = CameraCache()
 """Per-camera ray tables depend on the camera only, so every renderer in the process shares them."""
 
 
+def forget_cameras() -> None:
+    """Drop every camera's ray tables (about 350 MB for a 20 MP distorted camera)."""
+    _GRIDS.clear()
+    _RAYS.clear()
+
+
 @numba.njit(cache=True, inline="always")
 def _ray(mode, affine, grid, corners, r, c, mx, my, height, width):
     """Normalised-plane ray (x/z, y/z) of canvas pixel (r, c); NaN where undefined."""

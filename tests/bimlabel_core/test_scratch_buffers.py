@@ -46,3 +46,19 @@ def test_a_render_without_depth_draws_the_same_index_and_keeps_no_depth(schepend
         assert bare.depth_m is None and np.isfinite(full.depth_m[full.element_index >= 0]).all()
         np.testing.assert_array_equal(bare.element_index, full.element_index)
         assert bare.visible_px == full.visible_px
+
+
+def test_cleared_buffers_and_forgotten_ray_tables_are_made_again_the_same(schependomlaan_model):
+    from bimlabel_core.render import numba_zbuffer
+
+    renderer = get_renderer("numba", Scene.from_model(schependomlaan_model))
+    scratch = ScratchBuffers()
+    camera, pose = CAMERAS[1], site_poses(schependomlaan_model, 4, 2)[0]
+    before = renderer.render(camera, pose, scratch).element_index.copy()
+    assert scratch.nbytes > 0 and len(numba_zbuffer._RAYS._entries) > 0
+    scratch.clear()
+    numba_zbuffer.forget_cameras()
+    assert scratch.nbytes == 0 and not numba_zbuffer._RAYS._entries and not numba_zbuffer._GRIDS._entries
+    again = renderer.render(camera, pose, scratch).element_index
+    np.testing.assert_array_equal(again, before)
+    assert scratch.nbytes > 0 and len(numba_zbuffer._RAYS._entries) == 1
