@@ -7,7 +7,7 @@ from pathlib import Path
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from bimlabel_core.batch_summary import is_labelled_batch, read_batch_summary
+from bimlabel_core.batch_summary import is_labelled_batch, read_batch_summary, summarise_records
 from bimlabel_core.label_job import LabelJob
 
 
@@ -20,11 +20,13 @@ def label_batch(job: LabelJob, batches_dir: str, batch_name: str, fetched: dict 
         job = LabelJob(**{**job.__dict__, "image_names": tuple(n for n in job.image_names if n not in failed_fetch)})
     folder = job.batch_folder(batches_dir)
     cached = is_labelled_batch(folder)
-    if not cached:
+    if cached:
+        summary = read_batch_summary(folder)
+    else:
         from bimlabel_core.label_batch import run_label_job  # numba, OpenCV: not needed for a cached batch
 
-        run_label_job(job, folder)
-    result = batch_result(folder, cached, failed_fetch)
+        summary = summarise_records(run_label_job(job, folder))  # what it wrote, not read back
+    result = batch_result(folder, summary, cached, failed_fetch)
     get_run_logger().info("%s: %d photos, %d labels, %d failed%s", batch_name, result["images"], result["labels"],
                           len(result["failed"]), " (cached)" if cached else "")
     return result
@@ -34,7 +36,7 @@ def label_batch(job: LabelJob, batches_dir: str, batch_name: str, fetched: dict 
 def cached_batches(folders: list[str], observation: str) -> list[dict]:
     """Batches an earlier run labelled from the same inputs (the flow found them): their results,
     read from their summaries, in one task rather than one each."""
-    results = [batch_result(Path(folder), True) for folder in folders]
+    results = [batch_result(Path(folder), read_batch_summary(folder), True) for folder in folders]
     get_run_logger().info("%s: %d batches cached (%d photos, %d labels)", observation, len(results),
                           sum(r["images"] for r in results), sum(r["labels"] for r in results))
     return results
@@ -50,9 +52,9 @@ def release_labelling_memory() -> None:
         sys.modules["bimlabel_core.label_batch"].release_photo_memory()
 
 
-def batch_result(folder: Path, cached: bool, failed_fetch: dict[str, str] | None = None) -> dict:
-    """What the observation's manifest keeps of a batch: its folder, counts and failures."""
-    summary = read_batch_summary(folder)
+def batch_result(folder: Path, summary: dict, cached: bool, failed_fetch: dict[str, str] | None = None) -> dict:
+    """What the observation's manifest keeps of a batch (batch_summary's summary of it): its folder,
+    counts and failures."""
     failed = summary["failed"] + [[n, f"fetch failed: {r}"] for n, r in sorted((failed_fetch or {}).items())]
     return {"folder": str(folder), "images": summary["images"], "labels": summary["labels"], "failed": failed,
             "cached": cached}
