@@ -55,7 +55,7 @@ CONCURRENCY_PHOTOS = 8
 PROFILED = {
     "silhouette_kernel": "_silhouette_kernel", "render_kernel": "_render_kernel", "tile_ranges": "_tile_ranges",
     "setup_triangles": "_setup_triangles", "camera_rays_setup": "_camera_rays", "extract_labels": "extract_labels",
-    "png_lookup": "_lookup", "png_encode": "imencode", "overlay_jpg": "write_overlay_jpg",
+    "label_pngs": "write_label_pngs", "overlay_jpg": "write_overlay_jpg",
     "image_size": "image_size", "label_one": "_label_one",
 }
 """Profile rows: name -> function name as cProfile reports it (cumulative seconds)."""

@@ -17,14 +17,12 @@ from pathlib import Path
 from typing import Any, Literal
 
 import cv2
-import numba
 import numpy as np
 import numpy.typing as npt
 
 from bimlabel_core.atomic_files import write_bytes_atomically
-from bimlabel_core.kernel_threads import two_way_kernel
+from bimlabel_core.label_png import encode_label_pngs
 from bimlabel_core.labels import ElementLabel, IndexBuffer, decode_box
-from bimlabel_core.scratch_buffers import ScratchBuffers
 
 SPLITS = ("train", "val", "test")
 SplitBy = Literal["image", "observation"]
@@ -130,60 +128,51 @@ def place_image(src: str | Path, dst: str | Path) -> Path:
     return dst
 
 
-def _lookup(element_index: IndexBuffer, table: npt.NDArray, what: str,
-            scratch: ScratchBuffers | None) -> npt.NDArray:
-    """table[element] per pixel, 0 where element_index < 0 (into scratch's buffer named after what)."""
-    index = np.asarray(element_index)
-    if index.ndim != 2:
-        raise ValueError(f"element_index must be 2-D, got shape {index.shape}")
-    top = int(index.max(initial=-1))
-    if top >= len(table):
-        raise ValueError(f"{what} has {len(table)} entries but the buffer holds element {top}")
-    out = (scratch or ScratchBuffers()).array(what, index.shape, table.dtype)
-    _lookup_kernel(np.ascontiguousarray(index), np.ascontiguousarray(table), out)
-    return out
+def semantic_png_table(element_category_id: npt.ArrayLike) -> npt.NDArray:
+    """The per-element table of a semantic PNG: uint8 while ids fit (<= 255 categories), else uint16."""
+    table = np.asarray(element_category_id, np.int64)
+    if table.ndim != 1 or (table.size and table.min() < 0) or (table.size and table.max() > 65535):
+        raise ValueError("element_category_id must be a 1-D array of ids in [0, 65535]")
+    return table.astype(np.uint8 if table.size == 0 or table.max() <= 255 else np.uint16)
 
 
-@two_way_kernel(cache=True)
-def _lookup_kernel(index, table, out):
-    """One parallel pass (a fancy-indexed lookup of a 20 MP buffer took 0.45 s, this ~10 ms)."""
-    for r in numba.prange(index.shape[0]):
-        for c in range(index.shape[1]):
-            e = index[r, c]
-            out[r, c] = table[e] if e >= 0 else 0
+def instance_png_table(instance_ids: Mapping[int, int], n_elements: int) -> npt.NDArray[np.uint16]:
+    """The per-element table of an instance PNG (n_elements entries at least)."""
+    table = np.zeros(max(n_elements, max(instance_ids, default=-1) + 1), np.uint16)
+    for element, instance in instance_ids.items():
+        if not 1 <= instance <= 65535 or element < 0:
+            raise ValueError(f"element {element}: instance id must be in 1..65535, got {instance}")
+        table[element] = instance
+    return table
 
 
 def write_semantic_png(element_index: IndexBuffer, element_category_id: npt.ArrayLike,
-                       path: str | Path, scratch: ScratchBuffers | None = None) -> Path:
+                       path: str | Path) -> Path:
     """Category id per pixel as a PNG: 0 background (no element, or an unlabelled one).
 
     element_category_id : (n_elements,) int, category id (>= 1) of each element index, 0 for elements
     that are not labelled. The PNG is uint8 while ids fit (<= 255 categories), else uint16.
-    scratch : buffers reused from photo to photo for the pixel values (else a new array).
     """
-    table = np.asarray(element_category_id, np.int64)
-    if table.ndim != 1 or (table.size and table.min() < 0) or (table.size and table.max() > 65535):
-        raise ValueError("element_category_id must be a 1-D array of ids in [0, 65535]")
-    dtype = np.uint8 if table.size == 0 or table.max() <= 255 else np.uint16
-    image = _lookup(element_index, table.astype(dtype), "element_category_id", scratch)
-    return _write_image(path, image, ".png")
+    return write_label_pngs(element_index, [(semantic_png_table(element_category_id), path)])[0]
 
 
-def write_instance_png(element_index: IndexBuffer, instance_ids: Mapping[int, int], path: str | Path,
-                       scratch: ScratchBuffers | None = None) -> Path:
+def write_instance_png(element_index: IndexBuffer, instance_ids: Mapping[int, int], path: str | Path) -> Path:
     """Instance id per pixel as a 16-bit PNG: 0 background, else instance_ids[element].
 
     Use the 1-based position of the element's annotation within the image's annotations (in id order)
     so pixel value k is the k-th annotation; elements not in instance_ids (filtered out) are 0.
     """
-    index = np.asarray(element_index)
-    top = max(int(index.max(initial=-1)), max(instance_ids, default=-1))
-    table = np.zeros(top + 1, np.uint16)
-    for element, instance in instance_ids.items():
-        if not 1 <= instance <= 65535 or element < 0:
-            raise ValueError(f"element {element}: instance id must be in 1..65535, got {instance}")
-        table[element] = instance
-    return _write_image(path, _lookup(index, table, "instance_ids", scratch), ".png")
+    top = int(np.asarray(element_index).max(initial=-1)) + 1
+    return write_label_pngs(element_index, [(instance_png_table(instance_ids, top), path)])[0]
+
+
+def write_label_pngs(element_index: IndexBuffer, tables_and_paths: Sequence[tuple[npt.NDArray, str | Path]]
+                     ) -> list[Path]:
+    """A label PNG per (table, path), table[element] per pixel (0 where no element), from one pass over
+    the buffer (bimlabel_core.label_png); each file written atomically."""
+    names = [f"the table of {Path(path).name}" for _, path in tables_and_paths]
+    pngs = encode_label_pngs(element_index, [table for table, _ in tables_and_paths], names)
+    return [write_bytes_atomically(path, data) for (_, path), data in zip(tables_and_paths, pngs, strict=True)]
 
 
 def _write_image(path: str | Path, image: npt.NDArray, ext: str, params: Sequence[int] = ()) -> Path:

@@ -18,7 +18,13 @@ import numpy as np
 from bimlabel_core.batch_summary import RECORDS_FILE, SUMMARY_FILE, summary_bytes
 from bimlabel_core.cache import file_digest, read_cached_model, write_atomically
 from bimlabel_core.coco import LabelFilter
-from bimlabel_core.dataset import write_crops, write_instance_png, write_overlay_jpg, write_semantic_png
+from bimlabel_core.dataset import (
+    instance_png_table,
+    semantic_png_table,
+    write_crops,
+    write_label_pngs,
+    write_overlay_jpg,
+)
 from bimlabel_core.image_header import image_size, read_photo
 from bimlabel_core.kernel_threads import photo_compute_slot
 from bimlabel_core.label_job import LabelJob, posed_images_by_name
@@ -163,9 +169,9 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
     table = semantic_table.copy()
     filtered = np.setdiff1d(np.array(wanted, np.int64), np.array(kept, np.int64))
     table[filtered] = UNLABELLED_SEMANTIC
-    write_semantic_png(index, table, tmp / "semantic" / f"{stem}.png", scratch)
-    write_instance_png(index, {e: k + 1 for k, e in enumerate(kept)},
-                       tmp / "instances" / f"{stem}.png", scratch)
+    write_label_pngs(index, [(semantic_png_table(table), tmp / "semantic" / f"{stem}.png"),
+                             (instance_png_table({e: k + 1 for k, e in enumerate(kept)}, len(table)),
+                              tmp / "instances" / f"{stem}.png")])
     chosen = [labels[e] for e in kept]
     ties = []
     if name in job.overlay_names:  # the sample photos also list the pixels a depth tie decided
