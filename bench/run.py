@@ -10,6 +10,7 @@ from bench.common import RESULTS
 
 BENCHES = {
     "render": "bench.render:bench_render",
+    "label_png": "bench.label_png:bench_label_png",
     "ingest": "bench.ingest:bench_ingest",
     "scaling": "bench.scaling:bench_scaling",
     "prefect_overhead": "bench.prefect_overhead:bench_prefect_overhead",
