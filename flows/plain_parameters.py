@@ -8,10 +8,14 @@ take paths, numbers, strings, None and lists of them; for those the encoder chan
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from typing import Any
 
 from prefect import Flow
+
+HOOK_LISTS = ("on_completion_hooks", "on_failure_hooks", "on_cancellation_hooks", "on_crashed_hooks",
+              "on_running_hooks")
 
 
 def is_plain(value: Any) -> bool:
@@ -42,10 +46,19 @@ class PlainParameterFlow(Flow):
         return super().serialize_parameters(parameters)
 
     def with_options(self, **options) -> PlainParameterFlow:
-        """Prefect's with_options builds a plain Flow; the copy keeps this class (it adds no state)."""
-        copy = super().with_options(**options)
-        copy.__class__ = PlainParameterFlow
-        return copy
+        """Prefect's with_options builds a plain Flow; the copy keeps this class (it adds no state).
+        A new task runner alone (what every run sets) is a shallow copy with that runner: building the
+        flow anew derives its parameter schema from the function again, about 50 ms of a short run."""
+        if options.keys() == {"task_runner"} and options["task_runner"] is not None:
+            runner = options["task_runner"]
+            clone = copy.copy(self)
+            clone.task_runner = runner() if isinstance(runner, type) else runner
+            for hooks in HOOK_LISTS:  # as Prefect's with_options: the copy's hooks are its own lists
+                setattr(clone, hooks, list(getattr(self, hooks)))
+            return clone
+        clone = super().with_options(**options)
+        clone.__class__ = PlainParameterFlow
+        return clone
 
 
 def plain_parameter_flow(**options) -> Callable[[Callable], PlainParameterFlow]:

@@ -46,9 +46,27 @@ def start_prefect(quiet: bool = False) -> Callable[[], None]:
         import flows.label_site  # noqa: F401
 
         if temporary is not None:
+            _use_the_wait(temporary)
             temporary.url()  # waits until it answers
 
     return ready
+
+
+WHILE_THE_SERVER_STARTS = ("bimlabel_core.numba_start", "ifcopenshell.geom", "pycolmap", "pyarrow.parquet")
+"""What a run's first tasks load (numba's registries, 0.6 s; the IFC and COLMAP readers, 0.5 s), loaded
+instead while its temporary server starts: the server's start (about 4 s here) is the longer of the two."""
+
+
+def _use_the_wait(temporary) -> None:
+    """Each module of WHILE_THE_SERVER_STARTS, in turn, until the server answers."""
+    import importlib
+
+    for name in WHILE_THE_SERVER_STARTS:
+        if temporary.answers():
+            return
+        module = importlib.import_module(name)
+        if hasattr(module, "start_numba"):
+            module.start_numba()
 
 
 def _plain_http_ca_bundle() -> Path:

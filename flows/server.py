@@ -141,6 +141,10 @@ class TemporaryServer:
         with open(self.log_path, "wb") as log:
             self.process = _launch(self.port, temporary=True, log=log, settings=settings)
 
+    def answers(self) -> bool:
+        """Whether the server answers its health check now."""
+        return _healthy(self.api_url, timeout_s=0.2)
+
     def url(self, timeout_s: float = START_TIMEOUT_S) -> str:
         """The API URL once the server answers (ValueError when it does not)."""
         _wait_healthy(self.process, self.api_url, self.log_path, timeout_s)

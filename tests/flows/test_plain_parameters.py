@@ -44,3 +44,24 @@ def test_a_copy_with_other_options_keeps_the_plain_encoding():
     copy = PlainParameterFlow(_f, name="plain").with_options(name="other", retries=2)
     assert isinstance(copy, PlainParameterFlow) and copy.name == "other" and copy.retries == 2
     assert copy.serialize_parameters(PLAIN) == Flow(_f, name="prefect").serialize_parameters(PLAIN)
+
+
+def test_a_copy_with_another_task_runner_equals_prefects_own_copy():
+    from prefect.task_runners import ThreadPoolTaskRunner
+
+    from flows.plain_parameters import HOOK_LISTS
+
+    original = PlainParameterFlow(_f, name="plain", on_completion=[lambda *a: None])
+    runner = ThreadPoolTaskRunner(max_workers=3)
+    ours, prefects = original.with_options(task_runner=runner), Flow.with_options(original, task_runner=runner)
+    assert isinstance(ours, PlainParameterFlow) and ours.task_runner is runner
+    assert set(vars(ours)) == set(vars(prefects))
+    for key in vars(prefects):
+        if key == "parameters":
+            assert ours.parameters.model_dump() == prefects.parameters.model_dump()
+        elif key in HOOK_LISTS:
+            assert getattr(ours, key) == getattr(prefects, key)
+            assert getattr(ours, key) is not getattr(original, key)  # appending to the copy's leaves the original's
+        elif key != "task_runner":
+            assert getattr(ours, key) == getattr(prefects, key), key
+    assert isinstance(original.with_options(task_runner=ThreadPoolTaskRunner).task_runner, ThreadPoolTaskRunner)

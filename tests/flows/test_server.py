@@ -98,3 +98,33 @@ def test_a_users_own_api_keeps_its_tls_settings(monkeypatch):
     start_prefect(quiet=True)
     assert "PREFECT_API_SSL_CERT_FILE" not in os.environ
     assert os.environ["PREFECT_API_URL"] == "https://prefect.example.invalid/api"
+
+
+class _Server:
+    """A temporary server's health as `_use_the_wait` sees it: down for the first `down` checks."""
+
+    def __init__(self, down: int):
+        self.down, self.checks = down, 0
+
+    def answers(self) -> bool:
+        self.checks += 1
+        return self.checks > self.down
+
+
+def test_the_wait_for_a_starting_server_loads_what_the_first_tasks_need():
+    """While the temporary server starts, the run loads numba's registries and the IFC and COLMAP
+    readers, and stops as soon as the server answers."""
+    from bimlabel_core import numba_start
+    from flows.runtime import WHILE_THE_SERVER_STARTS, _use_the_wait
+
+    up = _Server(down=0)
+    _use_the_wait(up)
+    assert up.checks == 1  # answered at once: nothing loaded
+    starting = _Server(down=len(WHILE_THE_SERVER_STARTS) + 5)
+    _use_the_wait(starting)
+    assert starting.checks == len(WHILE_THE_SERVER_STARTS)
+    assert all(name in sys.modules for name in WHILE_THE_SERVER_STARTS)
+    assert numba_start._first_kernel.signatures  # numba's registries are loaded
+    halfway = _Server(down=2)
+    _use_the_wait(halfway)
+    assert halfway.checks == 3
