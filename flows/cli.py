@@ -123,7 +123,7 @@ def _label(args: argparse.Namespace) -> int:
 
         print(dry_run(site, args.date or None))
         return EXIT_OK
-    prefect_ready()
+    prefect_ready(first_run=not (args.out / site.name / "cache").exists())
     if worker_hosts:
         check_workers_reach_api(args.dask_address, worker_hosts)
     from flows.label_site import label_site

@@ -19,7 +19,7 @@ def start_prefect(quiet: bool = False) -> Callable[[], None]:
     the API the run reports to: PREFECT_API_URL when set, else the background server when it is up,
     else a temporary server launched now and stopped when the process exits (flows.server). Returns
     what to call before the first flow run: it imports Prefect and the flows (while that server starts,
-    so the two start-ups overlap) and waits until the server answers."""
+    so the two start-ups overlap) and waits until the server answers (see ready's first_run)."""
     defaults = {
         "PREFECT_SERVER_ANALYTICS_ENABLED": "false",  # no telemetry calls from a closed network
         "PREFECT_LOGGING_LEVEL": "WARNING" if quiet else "INFO",
@@ -42,19 +42,23 @@ def start_prefect(quiet: bool = False) -> Callable[[], None]:
             os.environ["PREFECT_API_URL"] = temporary.api_url  # read by Prefect's settings at its import
         os.environ.setdefault("PREFECT_API_SSL_CERT_FILE", str(_plain_http_ca_bundle()))
 
-    def ready() -> None:
+    def ready(first_run: bool = False) -> None:
+        """first_run: nothing was labelled into this output before, so the run's first tasks will
+        load numba and the IFC and COLMAP readers; they are loaded while the server starts."""
         import flows.label_site  # noqa: F401
 
         if temporary is not None:
-            _use_the_wait(temporary)
+            if first_run:
+                _use_the_wait(temporary)
             temporary.url()  # waits until it answers
 
     return ready
 
 
 WHILE_THE_SERVER_STARTS = ("bimlabel_core.numba_start", "ifcopenshell.geom", "pycolmap", "pyarrow.parquet")
-"""What a run's first tasks load (numba's registries, 0.6 s; the IFC and COLMAP readers, 0.5 s), loaded
-instead while its temporary server starts: the server's start (about 4 s here) is the longer of the two."""
+"""What a first run's first tasks load (numba's registries, 0.6 s; the IFC and COLMAP readers, 0.5 s),
+loaded instead while its temporary server starts: the server's start (about 4 s here) is the longer of
+the two. A rerun, which may need none of them, loads them only where its tasks do."""
 
 
 def _use_the_wait(temporary) -> None:
