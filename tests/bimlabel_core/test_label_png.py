@@ -36,9 +36,26 @@ def _check(index: np.ndarray, table: np.ndarray) -> bytes:
     assert decoded is not None and decoded.dtype == table.dtype and decoded.shape == index.shape
     np.testing.assert_array_equal(decoded, _expected(index, table))
     raw = zlib.decompress(_chunks(png)[b"IDAT"])  # raises on a wrong Adler-32 sum or a broken stream
-    height, width = index.shape
-    assert len(raw) == height * (width * table.itemsize + 1)
+    np.testing.assert_array_equal(_unfiltered(raw, index.shape, table.itemsize), _expected(index, table))
     return png
+
+
+def _unfiltered(raw: bytes, shape: tuple[int, int], bpp: int) -> np.ndarray:
+    """PNG's filters None, Sub and Up undone in numpy (a second decoder, beside libpng)."""
+    height, width = shape
+    rows = np.frombuffer(raw, np.uint8).reshape(height, width * bpp + 1)
+    out = np.zeros((height, width * bpp), np.uint8)
+    for r in range(height):
+        kind, data = rows[r, 0], rows[r, 1:]
+        if kind == 0:
+            out[r] = data
+        elif kind == 1:
+            out[r] = np.cumsum(data.reshape(width, bpp), axis=0, dtype=np.uint64).astype(np.uint8).reshape(-1)
+        elif kind == 2:
+            out[r] = data + (out[r - 1] if r else 0)
+        else:
+            raise AssertionError(f"row {r}: filter {kind} is not one this encoder writes")
+    return out.view(">u2").astype(np.uint16) if bpp == 2 else out
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
