@@ -76,15 +76,15 @@ def encode_label_pngs(element_index: npt.ArrayLike, tables: list[npt.NDArray],
         values[k, :n_values] = table[:n_values]
     bpp = np.array([t.itemsize for t in tables], np.int64)
     row_bytes = width * 2 + 1
-    tokens = np.empty((len(tables), min(height, ROWS_PER_BLOCK) * row_bytes), np.int32)  # pages only
+    # worst cases (a token a byte, 2 bytes of code a token): only the pages written are ever touched
+    tokens = np.empty((len(tables), min(height, ROWS_PER_BLOCK) * row_bytes), np.int32)
     out = np.empty((len(tables), 2 * height * row_bytes + 1024 * (height // ROWS_PER_BLOCK + 1)), np.uint8)
-    used = np.zeros(len(tables), np.int64)  # written are ever touched
+    used = np.zeros(len(tables), np.int64)
     adler = np.zeros(len(tables), np.int64)
     if _deflate(index, values, n_values, bpp, tokens, out, used, adler) >= 0:
         top = int(index.max())
-        what = next(w for t, w in zip(tables, names, strict=True) if top >= t.size)
-        raise ValueError(f"{what} has {min(t.size for t in tables if top >= t.size)} entries but the buffer "
-                         f"holds element {top}")
+        table, what = next((t, w) for t, w in zip(tables, names, strict=True) if top >= t.size)
+        raise ValueError(f"{what} has {table.size} entries but the buffer holds element {top}")
     pngs = []
     for k, table in enumerate(tables):
         stream = b"\x78\x01" + out[k, :used[k]].tobytes() + struct.pack(">I", int(adler[k]))

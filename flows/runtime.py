@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import atexit
+import functools
 import os
 import sys
 from collections.abc import Callable
@@ -55,22 +56,28 @@ def start_prefect(quiet: bool = False) -> Callable[[], None]:
     return ready
 
 
-WHILE_THE_SERVER_STARTS = ("bimlabel_core.numba_start", "ifcopenshell.geom", "pycolmap", "pyarrow.parquet")
-"""What a first run's first tasks load (numba's registries, 0.6 s; the IFC and COLMAP readers, 0.5 s),
-loaded instead while its temporary server starts: the server's start (about 4 s here) is the longer of
-the two. A rerun, which may need none of them, loads them only where its tasks do."""
+FIRST_TASKS_MODULES = ("ifcopenshell.geom", "pycolmap", "pyarrow.parquet")
+"""What a first run's first tasks import besides numba (the IFC and COLMAP readers, 0.5 s)."""
 
 
 def _use_the_wait(temporary) -> None:
-    """Each module of WHILE_THE_SERVER_STARTS, in turn, until the server answers."""
+    """Numba's start (its registries, 0.6 s), then each of FIRST_TASKS_MODULES, until the server
+    answers: what a first run's first tasks would load, loaded while its temporary server starts (the
+    server's start, about 4 s here, is the longer of the two). A rerun, which may need none of them,
+    loads them only where its tasks do."""
     import importlib
 
-    for name in WHILE_THE_SERVER_STARTS:
+    steps = [_start_numba, *(functools.partial(importlib.import_module, name) for name in FIRST_TASKS_MODULES)]
+    for step in steps:
         if temporary.answers():
             return
-        module = importlib.import_module(name)
-        if hasattr(module, "start_numba"):
-            module.start_numba()
+        step()
+
+
+def _start_numba() -> None:
+    from bimlabel_core.numba_start import start_numba  # imports numba: only once the wait is sure
+
+    start_numba()
 
 
 def _plain_http_ca_bundle() -> Path:

@@ -115,15 +115,15 @@ def test_the_wait_for_a_starting_server_loads_what_the_first_tasks_need():
     """While the temporary server starts, the run loads numba's registries and the IFC and COLMAP
     readers, and stops as soon as the server answers."""
     from bimlabel_core import numba_start
-    from flows.runtime import WHILE_THE_SERVER_STARTS, _use_the_wait
+    from flows.runtime import FIRST_TASKS_MODULES, _use_the_wait
 
     up = _Server(down=0)
     _use_the_wait(up)
     assert up.checks == 1  # answered at once: nothing loaded
-    starting = _Server(down=len(WHILE_THE_SERVER_STARTS) + 5)
+    starting = _Server(down=len(FIRST_TASKS_MODULES) + 5)
     _use_the_wait(starting)
-    assert starting.checks == len(WHILE_THE_SERVER_STARTS)
-    assert all(name in sys.modules for name in WHILE_THE_SERVER_STARTS)
+    assert starting.checks == 1 + len(FIRST_TASKS_MODULES)  # numba's start, then each module
+    assert all(name in sys.modules for name in FIRST_TASKS_MODULES)
     assert numba_start._first_kernel.signatures  # numba's registries are loaded
     halfway = _Server(down=2)
     _use_the_wait(halfway)
