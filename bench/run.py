@@ -11,6 +11,8 @@ from bench.common import RESULTS
 BENCHES = {
     "render": "bench.render:bench_render",
     "label_png": "bench.label_png:bench_label_png",
+    "decode_check": "bench.decode_check:bench_decode_check",
+    "dataset_memory": "bench.dataset_memory:bench_dataset_memory",
     "ingest": "bench.ingest:bench_ingest",
     "scaling": "bench.scaling:bench_scaling",
     "prefect_overhead": "bench.prefect_overhead:bench_prefect_overhead",

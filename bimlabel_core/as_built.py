@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import csv
 import os
-import tempfile
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +19,8 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
+
+from bimlabel_core.atomic_files import write_file_atomically
 
 AsBuiltStatus = Literal["detected", "built", "not_built"]
 STATUSES: tuple[str, ...] = ("detected", "built", "not_built")
@@ -264,11 +265,8 @@ def write_as_built_csv(result: AsBuiltResult, path: str | os.PathLike,
     ids = tuple(global_ids) if global_ids is not None else result.global_ids
     if len(ids) != len(result.status):
         raise ValueError(f"{len(ids)} GlobalIds for {len(result.status)} elements: pass global_ids")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="", encoding="utf-8") as fh:
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="", encoding="utf-8") as fh:
             writer = csv.writer(fh, lineterminator="\n")
             writer.writerow(["GlobalId", "status", "score", "samples", "observed", "matched"])
             for i, gid in enumerate(ids):
@@ -277,11 +275,8 @@ def write_as_built_csv(result: AsBuiltResult, path: str | os.PathLike,
                 score = "" if np.isnan(result.score[i]) else f"{result.score[i]:.4f}"
                 writer.writerow([gid, result.status[i], score, int(result.samples[i]),
                                  int(result.observed[i]), int(result.matched[i])])
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+
+    return write_file_atomically(path, write)
 
 
 SPARSE_SFM = DetectionSettings(threshold=0.02, not_built_below=0.001)

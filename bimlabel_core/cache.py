@@ -4,16 +4,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import shutil
-import tempfile
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from bimlabel_core.atomic_files import write_folder_atomically
 from bimlabel_core.ifc_model import BimModel, IngestSettings, read_models
 from bimlabel_core.parquet_tables import read_parquet
 
@@ -39,21 +37,6 @@ def digest_of(value) -> str:
     return hashlib.sha256((CACHE_VERSION + text).encode()).hexdigest()
 
 
-def write_atomically(folder: Path, writer: Callable[[Path], None]) -> Path:
-    """Run writer(tmp_folder) then rename tmp_folder to folder; a reader never sees a partial folder."""
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
-    try:
-        writer(tmp)
-        if folder.exists():
-            shutil.rmtree(folder)
-        os.replace(tmp, folder)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-    return folder
-
-
 def model_cache_folder(paths: list[str | Path], settings: IngestSettings, cache_dir: Path) -> Path:
     return cache_dir / f"bim-{file_digest(paths, settings.cache_key())[:24]}"
 
@@ -69,7 +52,7 @@ def load_model(paths: list[str | Path], settings: IngestSettings, cache_dir: Pat
     if (folder / "meta.json").is_file():
         return read_cached_model(folder)
     model = read_models(paths, settings)
-    write_atomically(folder, lambda tmp: write_cached_model(model, tmp))
+    write_folder_atomically(folder, lambda tmp: write_cached_model(model, tmp))
     return model
 
 

@@ -16,6 +16,10 @@ DEFAULT_CATEGORIES: tuple[str, ...] = (
 )
 """Default label categories, in the order that fixes their COCO ids (1-based)."""
 
+CATEGORY_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+"""A category name: it names folders (crops/<category>/) and YOLO classes, so letters, digits, '_' and
+'-' only, at most 64 characters, never a path."""
+
 TEMPORARY_NAME = r"(?i)(formwork|bekisting|schalung|coffrage|encofrado|shuttering|falsework)"
 SCAFFOLD_NAME = r"(?i)(scaffold|steiger|ger[uü]st|échafaudage|andamio)"
 
@@ -108,10 +112,15 @@ def read_category_config(path: str | Path) -> CategoryConfig:
         except (ValueError, re.error) as exc:
             raise ValueError(f"{path}: rule {i + 1}: {exc}") from None
     rules = tuple(user_rules) + (() if data.get("replace_defaults", False) else DEFAULT_RULES)
-    categories = list(data.get("categories", DEFAULT_CATEGORIES))
+    listed = data.get("categories", list(DEFAULT_CATEGORIES))
+    if not isinstance(listed, list):
+        raise ValueError(f"{path}: categories: expected a list of category names, got {listed!r}")
+    categories = list(listed)
     for rule in rules:
         if rule.category != IGNORE and rule.category not in categories:
             categories.append(rule.category)
+    for name in categories:
+        check_category_name(name, f"{path}: categories")
     if len(set(categories)) != len(categories):
         raise ValueError(f"{path}: duplicate category names in {categories}")
     return CategoryConfig(
@@ -120,6 +129,14 @@ def read_category_config(path: str | Path) -> CategoryConfig:
         inherit_from_assembly=bool(data.get("inherit_from_assembly", True)),
         source=str(path),
     )
+
+
+def check_category_name(name: object, where: str) -> str:
+    """`name` when it is a valid category name (CATEGORY_NAME); ValueError naming `where` otherwise."""
+    if not isinstance(name, str) or CATEGORY_NAME.fullmatch(name) is None:
+        raise ValueError(f"{where}: category {name!r} is not a valid name (letters, digits, '_' and '-', "
+                         "at most 64 characters)")
+    return name
 
 
 @dataclass(frozen=True)

@@ -11,8 +11,10 @@ key (Detectron2 reads it as a crowd flag).
 from __future__ import annotations
 
 import json
+import os
 import re
-from collections.abc import Sequence
+import shutil
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -21,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 from pycocotools import mask as mask_utils
 
-from bimlabel_core.atomic_files import write_bytes_atomically
+from bimlabel_core.atomic_files import temporary_name, write_bytes_atomically
 from bimlabel_core.labels import ElementLabel, RleDict, convex_hull, extract_labels, polygons
 
 SegmentationFormat = Literal["rle", "polygon"]
@@ -223,8 +225,101 @@ def write_coco(path: str | Path, images: list[dict], annotations: list[dict], ca
     NaN (a NaN raises ValueError) and no timestamps (the caller's `info` is written as given).
     """
     document = coco_document(images, annotations, categories, info)
-    text = json.dumps(document, ensure_ascii=False, separators=(",", ":"), allow_nan=False) + "\n"
-    return write_bytes_atomically(path, text.encode("utf-8"))
+    return write_bytes_atomically(path, _json_bytes(document) + b"\n")
+
+
+def _json_bytes(value: Any) -> bytes:
+    """The COCO files' JSON: compact, UTF-8, keys in their order, no NaN (ValueError)."""
+    return json.dumps(value, ensure_ascii=False, separators=(",", ":"), allow_nan=False).encode("utf-8")
+
+
+class CocoFileWriter:
+    """A COCO instances file written record by record, with the bytes write_coco gives for the same
+    records, holding none of them: images go to a temporary file beside `path`, annotations to a
+    second one, joined by close(), which renames the result to `path` (atomic, like write_coco).
+
+    Images come in ascending id order, each followed by its own annotations in ascending id order
+    (ids ascending across the file), so the file is sorted by id as write_coco sorts it. Use it as a
+    context manager: leaving the block by an exception removes both temporaries and writes nothing.
+    """
+
+    def __init__(self, path: str | Path, categories: Sequence[Mapping[str, Any]], info: dict | None = None):
+        self.path = Path(path)
+        self._categories = sorted((dict(c) for c in categories), key=lambda c: c["id"])
+        self._category_ids = {c["id"] for c in self._categories}
+        if len(self._category_ids) != len(self._categories):
+            raise ValueError(f"{self.path}: category ids must be unique")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._images_tmp, self._annotations_tmp = temporary_name(self.path), temporary_name(self.path)
+        self._images = open(self._images_tmp, "xb", buffering=1 << 20)
+        try:
+            self._annotations = open(self._annotations_tmp, "xb", buffering=1 << 20)
+        except OSError:
+            self._images.close()
+            self._images_tmp.unlink(missing_ok=True)
+            raise
+        self._images.write(b'{"info":' + _json_bytes(dict(DEFAULT_INFO if info is None else info))
+                           + b',"licenses":[],"images":[')
+        self._last_image_id = 0
+        self._last_annotation_id = 0
+        self._done = False
+
+    def add_image(self, record: Mapping[str, Any]) -> None:
+        """One image record (coco.image_record); its id above every earlier image's."""
+        image_id = record["id"]
+        if image_id <= self._last_image_id:
+            raise ValueError(f"{self.path}: image {image_id} comes after image {self._last_image_id}")
+        self._images.write((b"," if self._last_image_id else b"") + _json_bytes(record))
+        self._last_image_id = image_id
+
+    def add_annotation(self, record: Mapping[str, Any]) -> None:
+        """One annotation (coco.annotation_record) of the image added last; its id above every earlier one's."""
+        ann_id = record["id"]
+        if ann_id <= self._last_annotation_id:
+            raise ValueError(f"{self.path}: annotation {ann_id} comes after annotation {self._last_annotation_id}")
+        if record["image_id"] != self._last_image_id:
+            raise ValueError(f"{self.path}: annotation {ann_id} names image {record['image_id']}, not the image "
+                             f"added last ({self._last_image_id})")
+        if record["category_id"] not in self._category_ids:
+            raise ValueError(f"{self.path}: annotation {ann_id}: category {record['category_id']} is not known")
+        if "ignore" in record:
+            raise ValueError(f"{self.path}: annotation {ann_id} has an 'ignore' key (Detectron2 reads it as crowd)")
+        self._annotations.write((b"," if self._last_annotation_id else b"") + _json_bytes(record))
+        self._last_annotation_id = ann_id
+
+    def close(self) -> Path:
+        """Join the two parts, fsync and rename the file to `path`; returns `path`. Once only."""
+        if self._done:
+            raise ValueError(f"{self.path}: already closed")
+        try:
+            self._annotations.close()
+            self._images.write(b'],"annotations":[')
+            with open(self._annotations_tmp, "rb") as part:
+                shutil.copyfileobj(part, self._images, 1 << 20)
+            self._images.write(b'],"categories":' + _json_bytes(self._categories) + b"}\n")
+            self._images.flush()
+            os.fsync(self._images.fileno())
+            self._images.close()
+            os.replace(self._images_tmp, self.path)
+        finally:
+            self.abort()
+        return self.path
+
+    def abort(self) -> None:
+        """Close and remove the temporaries (the file at `path`, if any, is left as it was)."""
+        self._done = True
+        for handle, tmp in ((self._images, self._images_tmp), (self._annotations, self._annotations_tmp)):
+            handle.close()
+            tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> CocoFileWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, traceback) -> None:
+        if exc_type is None and not self._done:
+            self.close()
+        else:
+            self.abort()
 
 
 def read_coco(path: str | Path) -> dict[str, Any]:

@@ -7,11 +7,12 @@ output depends only on its inputs and the seed, so a rerun writes identical file
 from __future__ import annotations
 
 import colorsys
-import filecmp
 import hashlib
 import os
-import secrets
 import shutil
+import stat
+import sys
+from array import array
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -20,7 +21,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from bimlabel_core.atomic_files import write_bytes_atomically
+from bimlabel_core.atomic_files import temporary_name, write_bytes_atomically
 from bimlabel_core.label_png import encode_label_pngs
 from bimlabel_core.labels import ElementLabel, IndexBuffer, decode_box
 
@@ -37,7 +38,7 @@ SIDE_EDGES_PX = (0, 8, 16, 32, 64, 128, 256, 512, 1024, 2048)
 def assign_splits(image_keys: Sequence[str], groups: Sequence[str] | None = None,
                   ratios: tuple[float, float, float] = (0.8, 0.1, 0.1), seed: int = 0,
                   split_by: SplitBy = "image") -> dict[str, str]:
-    """key -> "train" | "val" | "test", seeded and independent of the input order.
+    """key -> "train" | "val" | "test", seeded and independent of the input order (keys sorted).
 
     split_by="image" splits images one by one (groups are ignored); "observation" keeps each group
     (e.g. the observation date of each image) in one split, and ratios count groups. Units are ordered
@@ -46,28 +47,52 @@ def assign_splits(image_keys: Sequence[str], groups: Sequence[str] | None = None
     those gets one (3 images -> 1/1/1), and train always gets one when its ratio is positive.
     """
     keys = [str(k) for k in image_keys]
-    if len(set(keys)) != len(keys):
-        raise ValueError("image keys must be unique")
-    ratios_f = [float(r) for r in ratios]
+    splits = split_indices(keys, groups, ratios, seed, split_by)
+    return dict(sorted(zip(keys, (SPLITS[i] for i in splits.tolist()), strict=True)))
+
+
+def split_indices(image_keys: Sequence[str], groups: Sequence[str] | None = None,
+                  ratios: tuple[float, float, float] = (0.8, 0.1, 0.1), seed: int = 0,
+                  split_by: SplitBy = "image") -> npt.NDArray[np.uint8]:
+    """assign_splits as one byte per image, in the keys' order: 0 train, 1 val, 2 test (SPLITS). For
+    many images: about 50 bytes an image while it works, where the dict takes a few hundred."""
+    ratios_f = tuple(float(r) for r in ratios)
     if len(ratios_f) != 3 or min(ratios_f) < 0 or sum(ratios_f) <= 0:
         raise ValueError(f"ratios must be three numbers >= 0 with a positive sum, got {ratios}")
     if split_by == "image":
-        unit_of = {k: k for k in keys}
+        units: Sequence[str] = image_keys
+        unit_of_image = None
     elif split_by == "observation":
-        if groups is None or len(groups) != len(keys):
+        if groups is None or len(groups) != len(image_keys):
             raise ValueError("split_by='observation' needs one group per image key")
-        unit_of = {k: str(g) for k, g in zip(keys, groups, strict=True)}
+        if len({str(k) for k in image_keys}) != len(image_keys):
+            raise ValueError("image keys must be unique")
+        units = sorted({str(g) for g in groups})
+        position = {u: i for i, u in enumerate(units)}
+        unit_of_image = np.fromiter((position[str(g)] for g in groups), np.int64, len(groups))
     else:
         raise ValueError(f"split_by must be 'image' or 'observation', got {split_by!r}")
-    units = sorted(set(unit_of.values()), key=lambda u: (_hash(seed, u), u))
-    counts = split_counts(len(units), tuple(ratios_f))
-    split_of_unit: dict[str, str] = {}
-    position = 0
-    for split, count in zip(SPLITS, counts, strict=True):
-        for unit in units[position:position + count]:
-            split_of_unit[unit] = split
-        position += count
-    return {k: split_of_unit[unit_of[k]] for k in sorted(keys)}
+    order = _hash_order(units, seed)
+    split_of_unit = np.empty(len(units), np.uint8)
+    split_of_unit[order] = np.repeat(np.arange(3, dtype=np.uint8), split_counts(len(units), ratios_f))
+    return split_of_unit if unit_of_image is None else split_of_unit[unit_of_image]
+
+
+def _hash_order(units: Sequence[str], seed: int) -> npt.NDArray[np.intp]:
+    """Positions of the units sorted by _hash(seed, unit) (ValueError when two are equal)."""
+    n = len(units)
+    digests = bytearray(32 * n)
+    for i, unit in enumerate(units):
+        digests[32 * i:32 * i + 32] = _hash(seed, str(unit))
+    # four big-endian 64-bit words per digest, compared word by word: the digests' byte order
+    words = np.frombuffer(digests, ">u8").reshape(n, 4).astype(np.uint64)
+    del digests
+    order = np.lexsort((words[:, 3], words[:, 2], words[:, 1], words[:, 0]))
+    first = words[order, 0]
+    for k in np.flatnonzero(first[1:] == first[:-1]).tolist():
+        if str(units[order[k]]) == str(units[order[k + 1]]):
+            raise ValueError(f"image keys must be unique, repeated: {str(units[order[k]])!r}")
+    return order
 
 
 def split_counts(n: int, ratios: tuple[float, float, float]) -> tuple[int, int, int]:
@@ -97,35 +122,107 @@ def overlay_sample(image_keys: Sequence[str], n: int = 20, seed: int = 0) -> lis
     return sorted(sorted(set(image_keys), key=lambda k: (_hash(seed, k), k))[:n])
 
 
-def _hash(seed: int, unit: str) -> str:
-    return hashlib.sha256(f"{int(seed)}\0{unit}".encode()).hexdigest()
+def _hash(seed: int, unit: str) -> bytes:
+    """SHA-256 of (seed, unit): the bytes sort as their hex digest does, in half the memory."""
+    return hashlib.sha256(f"{int(seed)}\0{unit}".encode()).digest()
 
 
 # --- images -----------------------------------------------------------------------------------------
 
-def place_image(src: str | Path, dst: str | Path) -> Path:
-    """Put the photo src at dst: a hard link when both are on one file system, else a copy.
+PlaceMode = Literal["copy", "symlink", "link"]
+"""How place_image puts a file in the dataset: "copy" (a file of its own), "symlink" (an absolute
+symbolic link to the source) or "link" (a hard link, for bimlabel's own cache files only)."""
+FICLONE = 0x40049409
+"""Linux's copy-on-write clone ioctl, _IOW(0x94, 9, int) in linux/fs.h (btrfs, XFS, bcachefs, ...)."""
 
-    Atomic (linked or copied to a temporary name beside dst, then renamed) and idempotent: nothing
-    happens when dst already is src (same inode) or a copy with the same size, time and contents.
+
+def place_image(src: str | Path, dst: str | Path, mode: PlaceMode = "copy") -> Path:
+    """Put the file src at dst, as `mode` says:
+
+    "copy": a file of its own with src's bytes and modification time (a copy-on-write clone where the
+    file system has them, see copy_file); editing it never edits src. For the user's photos.
+    "symlink": an absolute symbolic link to src (as given, not resolved).
+    "link": a hard link to src, or a copy when dst is on another file system: only for files that
+    bimlabel itself made or fetched (its caches), never for a user's photos.
+
+    Atomic (made under a temporary name beside dst, then renamed) and idempotent: nothing happens when
+    dst already is what mode makes (is_copy_of src; the same link; src itself, or a copy of it, for "link").
     """
     src, dst = Path(src), Path(dst)
     if not src.is_file():
         raise ValueError(f"{src}: no such image file")
+    if mode not in ("copy", "symlink", "link"):
+        raise ValueError(f"{dst}: place mode must be 'copy', 'symlink' or 'link', got {mode!r}")
     dst.parent.mkdir(parents=True, exist_ok=True)
-    if dst.exists() and (os.path.samefile(src, dst) or filecmp.cmp(src, dst, shallow=True)):
+    target = os.path.abspath(src)
+    if _already_placed(src, dst, mode, target):
         return dst
-    tmp = dst.with_name(f".{dst.stem}.{secrets.token_hex(6)}.tmp{dst.suffix}")
+    tmp = temporary_name(dst)
     try:
-        try:
-            os.link(src, tmp)
-        except OSError:  # another file system (EXDEV) or one without hard links
-            shutil.copy2(src, tmp)
+        if mode == "copy":
+            copy_file(src, tmp)
+        elif mode == "symlink":
+            os.symlink(target, tmp)
+        else:
+            try:
+                os.link(src, tmp)
+            except OSError:  # another file system (EXDEV) or one without hard links
+                copy_file(src, tmp)
         os.replace(tmp, dst)
     finally:
-        if tmp.exists():
+        if os.path.lexists(tmp):
             tmp.unlink()
     return dst
+
+
+def _already_placed(src: Path, dst: Path, mode: PlaceMode, target: str) -> bool:
+    if not os.path.lexists(dst):
+        return False
+    if mode == "symlink":
+        return dst.is_symlink() and os.readlink(dst) == target
+    if dst.is_symlink():
+        return False
+    if mode == "link" and os.path.samefile(src, dst):
+        return True
+    return is_copy_of(dst, src)
+
+
+def is_copy_of(path: str | Path, src: str | Path) -> bool:
+    """Whether path is a regular file of its own (not a link, not src's inode) with src's size and
+    modification time: what place_image(src, path, "copy") makes."""
+    try:
+        here, there = os.lstat(path), os.stat(src)
+    except FileNotFoundError:
+        return False
+    return (stat.S_ISREG(here.st_mode) and (here.st_dev, here.st_ino) != (there.st_dev, there.st_ino)
+            and here.st_size == there.st_size and here.st_mtime_ns == there.st_mtime_ns)
+
+
+def copy_file(src: str | Path, dst: str | Path) -> Path:
+    """Write the new file dst with src's bytes and modification time: a copy-on-write clone (Linux
+    FICLONE) where the file system can make one, else a copy (shutil.copyfile: sendfile or
+    copy_file_range where the platform has them). dst must not exist; its mode is the default one."""
+    src, dst = Path(src), Path(dst)
+    with open(src, "rb") as fin, open(dst, "xb") as fout:
+        cloned = _clone(fin.fileno(), fout.fileno())
+    if not cloned:
+        shutil.copyfile(src, dst)
+    status = os.stat(src)
+    os.utime(dst, ns=(status.st_atime_ns, status.st_mtime_ns))
+    return dst
+
+
+def _clone(src_fd: int, dst_fd: int) -> bool:
+    """Make dst_fd a copy-on-write clone of src_fd; False where the system or file system has none."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import fcntl  # POSIX only
+
+    try:
+        fcntl.ioctl(dst_fd, FICLONE, src_fd)
+    except OSError:  # EOPNOTSUPP / EINVAL (ext4, tmpfs, ...), EXDEV (another file system)
+        return False
+    return True
 
 
 def semantic_png_table(element_category_id: npt.ArrayLike) -> npt.NDArray:
@@ -280,35 +377,95 @@ SUMMARY_FIELDS = ("image_id", "category_id", "area", "visib_fract")
 def dataset_summary(coco_by_split: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """Counts of a written dataset: per split, images and labels; per category and split, labels and
     images showing it; COCO area ranges; histograms of sqrt(area) (edges SIDE_EDGES_PX) and
-    visib_fract (tenths)."""
+    visib_fract (tenths). The COCO dicts in memory; SummaryCounter counts the same image by image."""
     splits = [s for s in SPLITS if s in coco_by_split] + sorted(set(coco_by_split) - set(SPLITS))
     names: dict[int, str] = {}
     for split in splits:
         for cat in coco_by_split[split].get("categories", []):
             names.setdefault(cat["id"], cat["name"])
-    out: dict[str, Any] = {"splits": {}, "categories": {}}
+    counter = SummaryCounter(names, splits)
     for split in splits:
         coco = coco_by_split[split]
-        anns = coco.get("annotations", [])
-        area = np.array([a["area"] for a in anns], float)
-        visib = np.array([a.get("visib_fract", 1.0) for a in anns], float)
-        out["splits"][split] = {
-            "images": len(coco.get("images", [])),
-            "images_with_labels": len({a["image_id"] for a in anns}),
-            "labels": len(anns),
-            "area_ranges": {name: int(((area >= lo) & (area < hi)).sum())
-                            for name, (lo, hi) in AREA_RANGES.items()},
-            "side_px_histogram": np.histogram(np.sqrt(area), [*SIDE_EDGES_PX, np.inf])[0].tolist(),
-            "visib_fract_histogram": np.histogram(visib, np.linspace(0, 1, 11))[0].tolist(),
-        }
-        for cat_id, name in sorted(names.items()):
-            of_cat = [a for a in anns if a["category_id"] == cat_id]
+        counter.add_images(split, len(coco.get("images", [])))
+        by_image: dict[int, list] = {}
+        for ann in coco.get("annotations", []):
+            by_image.setdefault(ann["image_id"], []).append(ann)
+        for anns in by_image.values():
+            counter.add_labels(split, anns)
+    return counter.summary()
+
+
+class SummaryCounter:
+    """dataset_summary's counts, gathered image by image while a dataset is written: it keeps counts and
+    histograms, never the annotations (a few buffered areas and visible fractions at most)."""
+
+    FLUSH_AT = 1 << 14
+    """Buffered values per split that are binned at once (np.histogram per image would be slow)."""
+
+    def __init__(self, category_names: Mapping[int, str], splits: Sequence[str] = SPLITS):
+        self._names = dict(sorted(category_names.items()))
+        self._splits = list(splits)
+        self._counts = {s: {"images": 0, "images_with_labels": 0, "labels": 0} for s in self._splits}
+        self._by_category = {s: {c: [0, 0] for c in self._names} for s in self._splits}  # labels, images
+        self._ranges = {s: dict.fromkeys(AREA_RANGES, 0) for s in self._splits}
+        self._side = {s: np.zeros(len(SIDE_EDGES_PX), np.int64) for s in self._splits}
+        self._visib = {s: np.zeros(10, np.int64) for s in self._splits}
+        self._pending = {s: (array("d"), array("d")) for s in self._splits}  # areas, visible fractions
+
+    def add_images(self, split: str, count: int = 1) -> None:
+        """Count `count` more images of `split` (with or without labels)."""
+        self._check(split)
+        self._counts[split]["images"] += count
+
+    def add_labels(self, split: str, annotations: Sequence[Mapping[str, Any]]) -> None:
+        """The annotations (category_id, area, visib_fract: SUMMARY_FIELDS) of one image of `split`."""
+        self._check(split)
+        if not annotations:
+            return
+        counts = self._counts[split]
+        counts["images_with_labels"] += 1
+        counts["labels"] += len(annotations)
+        by_category = self._by_category[split]
+        for cat_id in {a["category_id"] for a in annotations} & by_category.keys():
+            by_category[cat_id][1] += 1
+        areas, visibs = self._pending[split]
+        for ann in annotations:
+            if ann["category_id"] in by_category:
+                by_category[ann["category_id"]][0] += 1
+            areas.append(float(ann["area"]))
+            visibs.append(float(ann.get("visib_fract", 1.0)))
+        if len(areas) >= self.FLUSH_AT:
+            self._flush(split)
+
+    def summary(self) -> dict[str, Any]:
+        """The summary (dataset_summary's dict) of everything counted so far."""
+        out: dict[str, Any] = {"splits": {}, "categories": {}}
+        for split in self._splits:
+            self._flush(split)
+            out["splits"][split] = {**self._counts[split], "area_ranges": dict(self._ranges[split]),
+                                    "side_px_histogram": self._side[split].tolist(),
+                                    "visib_fract_histogram": self._visib[split].tolist()}
+        for cat_id, name in self._names.items():
             entry = out["categories"].setdefault(name, {"id": cat_id, "labels": {}, "images": {}})
-            entry["labels"][split] = len(of_cat)
-            entry["images"][split] = len({a["image_id"] for a in of_cat})
-    out["side_px_edges"] = list(SIDE_EDGES_PX)
-    out["empty_categories"] = [n for n, e in out["categories"].items() if sum(e["labels"].values()) == 0]
-    return out
+            for split in self._splits:
+                entry["labels"][split], entry["images"][split] = self._by_category[split][cat_id]
+        out["side_px_edges"] = list(SIDE_EDGES_PX)
+        out["empty_categories"] = [n for n, e in out["categories"].items() if sum(e["labels"].values()) == 0]
+        return out
+
+    def _check(self, split: str) -> None:
+        if split not in self._counts:
+            raise ValueError(f"split {split!r} is not one of {self._splits}")
+
+    def _flush(self, split: str) -> None:
+        areas, visibs = self._pending[split]
+        area, visib = np.frombuffer(areas, float), np.frombuffer(visibs, float)
+        for name, (lo, hi) in AREA_RANGES.items():
+            self._ranges[split][name] += int(((area >= lo) & (area < hi)).sum())
+        self._side[split] += np.histogram(np.sqrt(area), [*SIDE_EDGES_PX, np.inf])[0]
+        self._visib[split] += np.histogram(visib, np.linspace(0, 1, 11))[0]
+        del area, visib  # an array with views on it cannot shrink
+        del areas[:], visibs[:]
 
 
 def summary_markdown(summary: Mapping[str, Any]) -> str:

@@ -1,7 +1,10 @@
-"""Photos from local folders, SMB, SFTP and S3 through fsspec: listing, resumable download, retries.
+"""Photos and inputs from local folders, SMB, SFTP and S3 through fsspec: listing, resumable download,
+retries, revalidation.
 
-A file is written to ``dest/.<name>.part`` and renamed to ``dest/<name>`` once its size matches the
-listing, so a complete-looking file is a complete file and a rerun skips it. Connection errors are
+A photo is written to a unique temporary name beside ``dest/<name>`` (atomic_files.temporary_name) and
+renamed once its size matches the listing, so a complete-looking file is a complete file and a rerun
+skips it. An input (a model file, a reconstruction folder, a table; :func:`fetch_location`) is
+revalidated on every call against the storage's fingerprint of it, kept beside the copy. Connection errors are
 retried per file with a fresh filesystem (``skip_instance_cache=True``): a cached fsspec SMB instance
 keeps talking to a dead connection after a server restart. smbclient pools one connection per server
 for the whole process, so every batch fetching at once shares it: logins to one server are made one at
@@ -9,16 +12,23 @@ a time (concurrent session set-ups on one connection fail as a refused login), a
 ``MAX_TRANSFERS_PER_SERVER`` files are read from it at once (more exhaust the connection's SMB
 credits), files are opened with shared read access (a retry may reopen a file whose earlier handle the
 server has not closed yet), and a retry never closes the pooled connection under the other readers (a
-dead one is replaced by smbclient itself). Secrets (storage options named in
-``site.SECRET_OPTIONS``) never appear in a log record or an error message.
+dead one is replaced by smbclient itself). A refused login, a missing file and a refused permission
+are never retried. Secrets (storage options whose names ``site.is_secret_option`` matches) never appear
+in a log record or an error message.
 """
 
 from __future__ import annotations
 
+import datetime as dt
+import difflib
 import errno
+import hashlib
+import inspect
+import json
 import logging
 import os
 import posixpath
+import shutil
 import stat
 import threading
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
@@ -28,7 +38,8 @@ from pathlib import Path
 from typing import Any, Literal, TypeVar
 from urllib.parse import urlsplit, urlunsplit
 
-from bimlabel_core.site import SECRET_OPTIONS, Site, protocol_of
+from bimlabel_core.atomic_files import replace_folder, temporary_name, write_bytes_atomically
+from bimlabel_core.site import ENV_SUFFIX, Site, StorageConfig, is_secret_option, protocol_of
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +63,27 @@ class RemoteFile:
     """Path relative to the images folder, posix separators, no '.' or '..' parts."""
     size: int
     """Bytes, as listed."""
+    modified_us: int | None = None
+    """Modification time as listed, microseconds since the epoch (None: the listing gives none). A
+    fetched copy gets it as its own mtime, so a photo replaced on the server is fetched again."""
+
+
+def modified_us_of(info: Mapping[str, Any]) -> int | None:
+    """A listing entry's modification time ('mtime', else S3's 'LastModified') in whole microseconds
+    since the epoch, exact for datetimes; None when it has none. Naive datetimes count as UTC (only
+    equality between listings matters)."""
+    for key in ("mtime", "LastModified", "last_modified"):
+        value = info.get(key)
+        if isinstance(value, dt.datetime):
+            if value.tzinfo is None:
+                value = value.replace(tzinfo=dt.UTC)
+            return (value - _EPOCH) // dt.timedelta(microseconds=1)
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            return round(value * 1_000_000)
+    return None
+
+
+_EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.UTC)
 
 
 @dataclass(frozen=True)
@@ -100,22 +132,121 @@ def redact_url(url: str) -> str:
 def storage_options_for(url: str, site: Site, environ: Mapping[str, str] | None = None) -> dict[str, Any]:
     """fsspec options for a location of `site`: its ``[storage.<protocol>]`` table, secrets read now.
 
-    ``<option>_env = "VAR"`` becomes ``<option> = environ["VAR"]``; ValueError naming the variable when
-    it is unset or empty. Locations whose protocol has no table get ``{}``.
+    ``<option>_env = "VAR"`` becomes ``<option> = environ["VAR"]`` at the same depth (so
+    ``client_kwargs = {aws_secret_access_key_env = "AWS_SECRET"}`` works); ValueError naming the
+    variable when it is unset or empty, and for an option the protocol does not take
+    (:func:`check_storage_options`). Locations whose protocol has no table get ``{}``.
     """
     protocol = protocol_of(url)
     config = site.storage.get(protocol)
     if config is None:
         return {}
+    _check_storage_table(site, config)
     environ = os.environ if environ is None else environ
-    options = dict(config.options)
-    for option, variable in config.secret_env.items():
+    options = _plain(config.options)
+    for dotted, variable in config.secret_env.items():
         value = environ.get(variable)
         if not value:
-            raise ValueError(f"{site.path}: storage.{protocol}.{option}_env: environment variable "
+            raise ValueError(f"{site.path}: storage.{protocol}.{dotted}{ENV_SUFFIX}: environment variable "
                              f"{variable} is not set (needed for {redact_url(url)})")
-        options[option] = value
+        *parents, name = dotted.split(".")
+        table = options
+        for parent in parents:
+            table = table.setdefault(parent, {})
+        table[name] = value
     return options
+
+
+def _plain(options: Mapping[str, Any]) -> dict[str, Any]:
+    """A nested copy with plain dicts (the site's tables are read-only mappings)."""
+    return {k: _plain(v) if isinstance(v, Mapping) else v for k, v in options.items()}
+
+
+def check_storage_options(site: Site) -> None:
+    """ValueError (one line, naming the site file, the key and the option) for an option of a
+    ``[storage.<protocol>]`` table that the protocol's fsspec filesystem does not take, or for a
+    protocol whose package is missing. Only each table's top-level names are checked (the contents of
+    ``client_kwargs`` and the like belong to the library they are passed to)."""
+    for config in site.storage.values():
+        _check_storage_table(site, config)
+
+
+def _check_storage_table(site: Site, config: StorageConfig) -> None:
+    key = f"storage.{config.protocol}"
+    try:
+        accepted = accepted_storage_options(config.protocol)
+    except ImportError:
+        raise ValueError(f"{site.path}: {key}: {_missing_package(config.protocol)}") from None
+    written = [(name, name) for name in config.options]
+    written += [(dotted + ENV_SUFFIX, dotted) for dotted in config.secret_env if "." not in dotted]
+    for name, option in sorted(written):
+        if option in accepted:
+            continue
+        if not accepted:
+            raise ValueError(f"{site.path}: {key}.{name}: {config.protocol}:// takes no storage options "
+                             f"(remove {option!r})")
+        close = difflib.get_close_matches(option, sorted(accepted), n=1)
+        hint = f"did you mean {close[0]!r}? " if close else ""
+        raise ValueError(f"{site.path}: {key}.{name}: {option!r} is not an option of {config.protocol}:// "
+                         f"({hint}it takes {', '.join(sorted(accepted))})")
+
+
+_SET_BY_BIMLABEL = frozenset({"skip_instance_cache", "asynchronous", "loop"})
+"""Filesystem arguments that a site file may not set: fetching passes them itself, or they make no
+sense outside Python (an event loop)."""
+
+
+def accepted_storage_options(protocol: str) -> frozenset[str]:
+    """The option names the fsspec filesystem of `protocol` takes (empty for 'file': a local path
+    needs none): its __init__'s named and documented parameters; for 'sftp' also those of
+    paramiko.SSHClient.connect, which fsspec passes its other options to. ImportError when the
+    protocol's package is missing."""
+    if protocol == "file":
+        return frozenset()
+    import fsspec
+
+    cls = fsspec.get_filesystem_class(protocol)
+    names = _parameter_names(cls.__init__) | _documented_names(cls.__doc__) | _documented_names(
+        cls.__init__.__doc__)
+    if protocol == "sftp":
+        import paramiko
+
+        names |= _parameter_names(paramiko.SSHClient.connect) - {"hostname"}  # the URL's host
+    return frozenset(names - _SET_BY_BIMLABEL - _var_names(cls.__init__))
+
+
+def _parameter_names(function: Callable[..., Any]) -> set[str]:
+    kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    return {p.name for p in inspect.signature(function).parameters.values() if p.kind in kinds} - {"self"}
+
+
+def _var_names(function: Callable[..., Any]) -> set[str]:
+    kinds = (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)
+    return {p.name for p in inspect.signature(function).parameters.values() if p.kind in kinds}
+
+
+def _documented_names(doc: str | None) -> set[str]:
+    """Names in a numpydoc ``Parameters`` section (``name : type`` or ``name: type`` lines), e.g. the
+    ``temppath`` and ``host_key_policy`` that fsspec's SFTP filesystem takes from its **ssh_kwargs."""
+    lines = inspect.cleandoc(doc or "").splitlines()
+    names: set[str] = set()
+    inside = False
+    for i, line in enumerate(lines):
+        heading = i + 1 < len(lines) and set(lines[i + 1].strip()) == {"-"} and line.strip()
+        if heading:
+            inside = line.strip() == "Parameters"
+        elif inside and line[:1].isalpha():
+            name = line.split(":", 1)[0].strip()
+            if ":" in line and name.isidentifier():
+                names.add(name)
+    return names
+
+
+def _missing_package(protocol: str) -> str:
+    hints = {"s3": "pip install 'bimlabel[s3]'", "sftp": "pip install 'bimlabel[sftp]'",
+             "smb": "pip install smbprotocol"}
+    return (f"reading {protocol}:// needs a package that is missing "
+            f"({hints.get(protocol, 'install its fsspec backend')})")
 
 
 def list_images(url: str, storage_options: Mapping[str, Any] | None = None, retries: int = 3,
@@ -137,21 +268,21 @@ def list_images(url: str, storage_options: Mapping[str, Any] | None = None, retr
     try:
         listing, _ = connector.call(find)
     except _Failure as failure:
-        raise ValueError(connector.message(failure, "listing")) from None
+        raise connector.error(failure, "listing") from None
     files = []
     for path, info in listing.items():
         if info.get("type", "file") != "file":
             continue
         name = _relative_name(path, connector.root, url)
         if name.lower().endswith(IMAGE_SUFFIXES) and not any(p.startswith(".") for p in name.split("/")):
-            files.append(RemoteFile(name, int(info["size"])))
+            files.append(RemoteFile(name, int(info["size"]), modified_us_of(info)))
     return sorted(files, key=lambda f: f.name)
 
 
 def _smb_find(fs: Any, root: str) -> dict[str, dict[str, Any]]:
     """fs.find(root, detail=True) for an fsspec SMB filesystem, from the directory listings alone.
     fsspec's SMB `ls` asks the server for each entry's details one at a time (4 ms each here: 5 s
-    for 1,300 photos); a directory query already returns every entry's size and type."""
+    for 1,300 photos); a directory query already returns every entry's size, type and last write."""
     import smbclient
     from fsspec.implementations.smb import _as_unc_path
 
@@ -164,7 +295,8 @@ def _smb_find(fs: Any, root: str) -> dict[str, dict[str, Any]]:
             if entry.is_dir():
                 folders.append(path)
             else:
-                found[path] = {"name": path, "type": "file", "size": entry.smb_info.end_of_file}
+                found[path] = {"name": path, "type": "file", "size": entry.smb_info.end_of_file,
+                               "mtime": entry.smb_info.last_write_time}
     return found
 
 
@@ -206,7 +338,7 @@ def iter_fetch(files: Iterable[RemoteFile], url: str, dest_dir: str | os.PathLik
             try:
                 result = future.result()
             except _Failure as failure:
-                raise ValueError(connector.message(failure, "download")) from None
+                raise connector.error(failure, "download") from None
             yield result
     finally:
         connector.stop.set()
@@ -214,12 +346,15 @@ def iter_fetch(files: Iterable[RemoteFile], url: str, dest_dir: str | os.PathLik
 
 
 def is_fetched(file: RemoteFile, dest_dir: str | os.PathLike[str]) -> bool:
-    """The file is in dest_dir with the listed size (downloads land under a temporary name, then are
-    renamed, so such a file is complete)."""
+    """The file is in dest_dir with the listed size and, where the listing gives one, its modification
+    time (downloads land under a temporary name, then are renamed, so such a file is complete; a
+    photo replaced on the server since is fetched again)."""
     try:
         found = (Path(dest_dir) / file.name).stat()
     except OSError:
         return False
+    if file.modified_us is not None and found.st_mtime_ns // 1000 != file.modified_us:
+        return False  # replaced on the server since it was fetched (fetches stamp the listed time)
     return stat.S_ISREG(found.st_mode) and found.st_size == file.size
 
 
@@ -246,27 +381,21 @@ def fetch_files(files: Iterable[RemoteFile], url: str, dest_dir: str | os.PathLi
 
 def _fetch_one(connector: _Connector, file: RemoteFile, dest_dir: Path, chunk_bytes: int) -> FetchResult:
     target = dest_dir / file.name
-    part = target.with_name(f".{target.name}.part")
     remote = posixpath.join(connector.root, file.name)
 
     def download(fs: Any) -> int:
-        written = 0
+        part = temporary_name(target, "part")  # a fresh name per attempt: nothing shares it
         try:
-            with fs.open(remote, "rb") as source, _local(part.open, "wb") as sink:
-                while chunk := source.read(chunk_bytes):
-                    if connector.stop.is_set():
-                        raise _Stopped()
-                    _local(sink.write, chunk)
-                    written += len(chunk)
-            if written != file.size:
-                raise _SizeMismatch(f"received {written} bytes, the listing said {file.size}")
+            _stream(fs, remote, part, file.size, connector.stop, chunk_bytes)
+            if file.modified_us is not None:  # the listed time, which is_fetched compares
+                _local(os.utime, part, ns=(file.modified_us * 1000, file.modified_us * 1000))
             _local(os.replace, part, target)
         except BaseException:
             part.unlink(missing_ok=True)
             raise
-        return written
+        return file.size
 
-    _local(part.parent.mkdir, parents=True, exist_ok=True)
+    _local(target.parent.mkdir, parents=True, exist_ok=True)
 
     try:
         written, attempts = connector.call(download, file.name)
@@ -293,6 +422,38 @@ def _local(function: Callable[..., T], *args: Any, **kwargs: Any) -> T:
         raise LocalWriteError(exc.errno, exc.strerror, exc.filename) from None
 
 
+def _stream(fs: Any, remote: str, local: Path, size: int, stop: threading.Event, chunk_bytes: int = CHUNK_BYTES,
+            digest: Any = None) -> None:
+    """Copy the remote file to `local` in chunks (feeding `digest` when given); _SizeMismatch unless
+    exactly `size` bytes arrive, _Stopped when `stop` is set."""
+    written = 0
+    with fs.open(remote, "rb") as source, _local(local.open, "wb") as sink:
+        while chunk := source.read(chunk_bytes):
+            if stop.is_set():
+                raise _Stopped()
+            _local(sink.write, chunk)
+            if digest is not None:
+                digest.update(chunk)
+            written += len(chunk)
+    if written != size:
+        raise _SizeMismatch(f"received {written} bytes, the listing said {size}")
+
+
+class StorageError(ValueError):
+    """A location could not be read: one line, no traceback, no secret. ``kind`` says why: 'auth' (the
+    login was refused), 'missing', 'permanent' (permission denied and the like), 'unreachable' (no
+    connection after the retries), 'connection' or 'size' (transfers kept failing)."""
+
+    def __init__(self, message: str, kind: str):
+        super().__init__(message)
+        self.kind = kind
+
+    @property
+    def transient(self) -> bool:
+        """Whether trying again later may succeed (never for a refused login or a missing file)."""
+        return self.kind in ("unreachable", "connection", "size")
+
+
 class _Stopped(Exception):
     """The generator was closed: abandon the file."""
 
@@ -313,6 +474,13 @@ _CONNECTION_ERRORS = {"SMBException", "SSHException", "EOFError", "TimeoutError"
                       "ConnectTimeoutError", "ReadTimeoutError", "ClientConnectorError", "ServerDisconnectedError"}
 
 
+_SMB_DENIED = {0xC0000022, 0xC00000CA}
+"""NT statuses STATUS_ACCESS_DENIED and STATUS_NETWORK_ACCESS_DENIED, which smbclient raises as an
+SMBOSError with errno 0."""
+_SMB_SHARING_VIOLATION = 0xC0000043
+"""STATUS_SHARING_VIOLATION (errno EPERM in smbclient): another client holds the file; retried."""
+
+
 def _error_kind(exc: BaseException) -> str:
     """'auth', 'missing', 'permanent' (this file only), 'size', 'connection' (retry) or 'bug' (raise;
     local write errors too)."""
@@ -325,6 +493,11 @@ def _error_kind(exc: BaseException) -> str:
         return "missing"
     if isinstance(exc, _SizeMismatch):
         return "size"
+    status = getattr(exc, "ntstatus", None)
+    if status in _SMB_DENIED:
+        return "permanent"
+    if status == _SMB_SHARING_VIOLATION:
+        return "connection"
     if isinstance(exc, OSError):
         if exc.errno == errno.ENOENT:
             return "missing"
@@ -352,10 +525,7 @@ class _Connector:
         try:
             self.cls = fsspec.get_filesystem_class(self.protocol)
         except ImportError:
-            extra = {"s3": "s3", "sftp": "sftp", "smb": "smb"}.get(self.protocol)
-            hint = f"pip install 'bimlabel[{extra}]'" if extra else "install its fsspec backend"
-            raise ValueError(f"{redact_url(url)}: reading {self.protocol}:// needs a package that is missing "
-                             f"({hint})") from None
+            raise ValueError(f"{redact_url(url)}: {_missing_package(self.protocol)}") from None
         self.kwargs = {**storage_options, **self.cls._get_kwargs_from_urls(url)}  # the URL's host wins
         if self.protocol == "smb":
             self.kwargs.setdefault("register_session_retries", 0)  # our retries wait instead
@@ -365,7 +535,7 @@ class _Connector:
         self._login, self._transfers = _server_gates(server)
         self.retries, self.backoff_s = retries, tuple(backoff_s)
         self.stop = threading.Event()
-        self._secrets = [str(v) for k, v in self.kwargs.items() if k in SECRET_OPTIONS and v]
+        self._secrets = _secret_values(self.kwargs)
         self._lock = threading.Lock()
         self._fs: Any = None
         self._generation = 0
@@ -421,17 +591,21 @@ class _Connector:
                     raise _Stopped()
         raise _Failure(kind, reason, self.retries + 1)
 
-    def message(self, failure: _Failure, doing: str) -> str:
-        """One line for a ValueError: no traceback, no secret."""
+    def error(self, failure: _Failure, doing: str, thing: str = "folder") -> StorageError:
+        """One line: no traceback, no secret. `thing`: what a missing location is called."""
         where = redact_url(self.url)
         if failure.kind == "auth":
             user = self.kwargs.get("username")
-            return f"{where}: the server refused the login of user {user!r} (wrong user name or password?)"
-        if failure.kind == "unreachable":
-            return f"{where}: cannot reach the server after {failure.attempts} attempts: {failure.reason}"
-        if failure.kind == "missing":
-            return f"{where}: folder not found ({failure.reason})"
-        return f"{where}: {doing} failed after {failure.attempts} attempts: {failure.reason}"
+            message = f"{where}: the server refused the login of user {user!r} (wrong user name or password?)"
+        elif failure.kind == "unreachable":
+            message = f"{where}: cannot reach the server after {failure.attempts} attempts: {failure.reason}"
+        elif failure.kind == "missing":
+            message = f"{where}: {thing} not found ({failure.reason})"
+        elif failure.kind == "permanent":
+            message = f"{where}: {doing} refused: {failure.reason}"
+        else:
+            message = f"{where}: {doing} failed after {failure.attempts} attempts: {failure.reason}"
+        return StorageError(message, failure.kind)
 
     def _one_line(self, exc: BaseException) -> str:
         lines = str(exc).strip().splitlines()
@@ -439,6 +613,18 @@ class _Connector:
         for secret in self._secrets:
             text = text.replace(secret, "***")
         return text
+
+
+def _secret_values(options: Mapping[str, Any], inside_secret: bool = False) -> list[str]:
+    """The values of the secret options, at any depth (to be masked in messages)."""
+    found = []
+    for name, value in options.items():
+        secret = inside_secret or is_secret_option(str(name))
+        if isinstance(value, Mapping):
+            found += _secret_values(value, secret)
+        elif secret and isinstance(value, str | bytes) and value:
+            found.append(value.decode(errors="replace") if isinstance(value, bytes) else value)
+    return found
 
 
 _GATES: dict[tuple, tuple[threading.Lock, threading.BoundedSemaphore]] = {}
@@ -471,40 +657,160 @@ def _relative_name(path: str, root: str, url: str) -> str:
     return name
 
 
+FINGERPRINT_FORMAT = 1
+VERSION_KEYS = ("ETag", "etag", "LastModified", "last_modified", "mtime")
+"""What a storage's listing says about a file's version: S3's ETag and LastModified, an mtime
+elsewhere. A file with none of them is compared by its content (downloaded and hashed)."""
+
+FetchOutcome = Literal["kept", "fetched"]
+
+
+def fingerprint_path(dest: str | os.PathLike[str]) -> Path:
+    """Where :func:`fetch_location` keeps the fingerprint of the copy at `dest`: its hidden sibling
+    ``.<name>.fingerprint.json``."""
+    dest = Path(dest)
+    return dest.with_name(f".{dest.name}.fingerprint.json")
+
+
 def fetch_location(url: str, dest: str | os.PathLike[str], storage_options: Mapping[str, Any] | None = None,
                    retries: int = 3, backoff_s: Sequence[float] = DEFAULT_BACKOFF_S) -> Path:
-    """A remote file or folder (a model, a reconstruction, a table) copied to `dest` (atomically:
-    fetched beside it, then renamed); returned as is when `dest` is already complete from a run before.
+    """A remote file or folder (a model, a reconstruction, a table) copied to `dest`, revalidated on
+    every call: the copy is kept while the storage's fingerprint of the location equals the one stored
+    beside it (:func:`fingerprint_path`), else fetched again under a unique temporary name and put in
+    place atomically (a reader sees the old copy or the new one).
+
+    The fingerprint is the location's kind and, for each file (a folder: every file below it, by
+    relative name), its size and version (:data:`VERSION_KEYS`); where the storage gives no version, the
+    location is downloaded and its SHA-256 compared instead. It is taken before the download, so a file
+    changing meanwhile is fetched again on the next call. StorageError (a ValueError: one line, no
+    secret) for a refused login, a missing location or a refused permission (not retried) and for
+    connection failures after `retries`; LocalWriteError when `dest` cannot be written.
     """
-    import shutil
-    import time
-
-    import fsspec
-
     dest = Path(dest)
-    if dest.exists():
-        return dest
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.with_name(f".{dest.name}.part")
-    last: BaseException | None = None
-    for attempt in range(retries + 1):
+    connector = _Connector(url, storage_options or {}, retries, backoff_s)
+    stored = _stored_fingerprint(dest)
+    _local(dest.parent.mkdir, parents=True, exist_ok=True)
+    try:
+        outcome, _ = connector.call(lambda fs: _refresh(fs, connector, dest, stored))
+    except _Failure as failure:
+        raise connector.error(failure, "download", thing="file or folder") from None
+    log.info("%s: %s %s", redact_url(url), "unchanged, keeping" if outcome == "kept" else "new or changed, fetched",
+             dest)
+    return dest
+
+
+def _refresh(fs: Any, connector: _Connector, dest: Path, stored: dict[str, Any] | None) -> FetchOutcome:
+    """One attempt of fetch_location: fingerprint the location, keep or replace the copy."""
+    record = _remote_fingerprint(fs, connector)
+    hashed = any(not entry["version"] for entry in record["entries"])
+    if not hashed and record == stored and _copy_matches(dest, record):
+        return "kept"
+    tmp = temporary_name(dest, "part")
+    try:
+        digests = _download(fs, connector, record, tmp, hashed)
+        if hashed:
+            record = {**record, "entries": [{**e, "sha256": digests[e["name"]]} for e in record["entries"]]}
+            if record == stored and _copy_matches(dest, record):
+                return "kept"
+        fingerprint = fingerprint_path(dest)
+        _local(fingerprint.unlink, missing_ok=True)  # no claim about the copy while it is replaced
+        _local(_install, tmp, dest, record["kind"])
+        text = json.dumps(record, indent=1, sort_keys=True) + "\n"
+        _local(write_bytes_atomically, fingerprint, text.encode())
+    finally:
+        _remove(tmp)
+    return "fetched"
+
+
+def _remote_fingerprint(fs: Any, connector: _Connector) -> dict[str, Any]:
+    root = connector.root
+    info = fs.info(root)
+    if info.get("type") == "directory":
+        listing = _smb_find(fs, root) if connector.protocol == "smb" else fs.find(root, detail=True)
+        entries = [{"name": _relative_name(path, root, connector.url), "size": int(item["size"]),
+                    "version": _version(item)}
+                   for path, item in listing.items() if item.get("type", "file") == "file"]
+        kind = "folder"
+    else:
+        entries = [{"name": "", "size": int(info["size"]), "version": _version(info)}]
+        kind = "file"
+    return {"format": FINGERPRINT_FORMAT, "url": redact_url(connector.url), "kind": kind,
+            "entries": sorted(entries, key=lambda e: e["name"])}
+
+
+def _version(info: Mapping[str, Any]) -> dict[str, Any]:
+    """The version fields of one listing entry, as JSON values (datetimes in ISO format)."""
+    version = {}
+    for key in VERSION_KEYS:
+        value = info.get(key)
+        if isinstance(value, dt.datetime | dt.date):
+            version[key] = value.isoformat()
+        elif isinstance(value, bool | int | float | str):
+            version[key] = value
+        elif value is not None:
+            version[key] = str(value)
+    return version
+
+
+def _download(fs: Any, connector: _Connector, record: Mapping[str, Any], tmp: Path,
+              hashed: bool) -> dict[str, str]:
+    """The fingerprinted files into `tmp` (a file, or a folder of them); their SHA-256 when `hashed`."""
+    digests = {}
+    if record["kind"] == "folder":
+        _local(tmp.mkdir)
+    for entry in record["entries"]:
+        local = tmp / entry["name"] if entry["name"] else tmp
+        remote = posixpath.join(connector.root, entry["name"]) if entry["name"] else connector.root
+        _local(local.parent.mkdir, parents=True, exist_ok=True)
+        digest = hashlib.sha256() if hashed else None
+        _stream(fs, remote, local, entry["size"], connector.stop, digest=digest)
+        if digest is not None:
+            digests[entry["name"]] = digest.hexdigest()
+    return digests
+
+
+def _copy_matches(dest: Path, record: Mapping[str, Any]) -> bool:
+    """The local copy is there, of the recorded kind, with every recorded file at its recorded size."""
+    if record["kind"] == "folder" and not (dest.is_dir() and not dest.is_symlink()):
+        return False
+    for entry in record["entries"]:
+        path = dest / entry["name"] if entry["name"] else dest
         try:
-            fs, path = fsspec.core.url_to_fs(url, skip_instance_cache=True, **dict(storage_options or {}))
-            if tmp.exists():
-                shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
-            if fs.isdir(path):
-                fs.get(path.rstrip("/") + "/", str(tmp), recursive=True)
-            elif fs.exists(path):
-                fs.get(path, str(tmp))
-            else:
-                raise ValueError(f"{redact_url(url)}: not found")
-            os.replace(tmp, dest)
-            return dest
-        except ValueError:
-            raise
-        except Exception as exc:  # network and protocol errors of any fsspec backend
-            last = exc
-            if attempt < retries:
-                time.sleep(backoff_s[min(attempt, len(backoff_s) - 1)])
-    raise ValueError(f"{redact_url(url)}: cannot fetch after {retries + 1} attempts: "
-                     f"{type(last).__name__}: {last}")
+            found = path.stat()
+        except OSError:
+            return False
+        if not stat.S_ISREG(found.st_mode) or found.st_size != entry["size"]:
+            return False
+    return True
+
+
+def _stored_fingerprint(dest: Path) -> dict[str, Any] | None:
+    """The fingerprint recorded with the copy at `dest`; None when there is none (or it is unreadable:
+    the location is then fetched again)."""
+    try:
+        record = json.loads(fingerprint_path(dest).read_text())
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) and record.get("format") == FINGERPRINT_FORMAT else None
+
+
+def _install(tmp: Path, dest: Path, kind: str) -> None:
+    """Put the downloaded `tmp` at `dest` with renames (a file by os.replace, a folder by
+    replace_folder); a copy of the other kind there is removed first."""
+    if kind == "file":
+        if dest.is_dir() and not dest.is_symlink():
+            shutil.rmtree(dest)
+        os.replace(tmp, dest)
+    elif kind == "folder":
+        if dest.is_symlink() or dest.is_file():
+            dest.unlink()
+        replace_folder(tmp, dest)
+    else:
+        raise ValueError(f"{dest}: unknown kind of location {kind!r}")
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        path.unlink(missing_ok=True)

@@ -45,6 +45,19 @@ ELEMENT_SCHEMA = pa.schema([
 
 
 @dataclass(frozen=True)
+class ZipLimits:
+    """How far an .ifczip member may expand (a zip bomb is refused before it is read)."""
+
+    max_bytes: int = 4096 * 2**20
+    """Expanded size of the IFC member, bytes."""
+    max_ratio: float = 200.0
+    """Expanded size / compressed size (IFC text compresses about 5x)."""
+
+
+DEFAULT_ZIP_LIMITS = ZipLimits()
+
+
+@dataclass(frozen=True)
 class IngestSettings:
     """How IFC files become meshes."""
 
@@ -55,6 +68,8 @@ class IngestSettings:
     duplicate_priority: tuple[str, ...] = ()
     """File names (or stems), first wins, for a GlobalId that two files model differently."""
     categories: CategoryConfig = field(default_factory=CategoryConfig)
+    zip_limits: ZipLimits = field(default_factory=ZipLimits, compare=False)
+    """How far an .ifczip may expand; not part of the cache key (it changes no geometry)."""
 
     def cache_key(self) -> str:
         return repr((self.geometry_library, self.duplicate_priority, self.categories.cache_key()))
@@ -89,29 +104,85 @@ class BimModel:
         return self.elements.column(name).to_pylist()
 
 
-def open_ifc(path: str | Path):
-    """Open an .ifc or .ifczip; ValueError naming the file for anything that is not a readable IFC."""
-    import ifcopenshell
+def open_ifc(path: str | Path, limits: ZipLimits = DEFAULT_ZIP_LIMITS):
+    """Open an .ifc or .ifczip; ValueError naming the file for anything that is not a readable IFC:
+    no STEP header or trailer, a syntax error anywhere in the file, an unsupported schema, or an
+    .ifczip whose member expands beyond `limits` (streamed to a temporary file, never held whole)."""
+    import tempfile
 
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: no such file")
     if zipfile.is_zipfile(path):
+        with tempfile.TemporaryDirectory(prefix="bimlabel-ifczip-") as folder:
+            return _parse_ifc(path, _expand_ifczip(path, Path(folder), limits))
+    return _parse_ifc(path, path)
+
+
+def _expand_ifczip(path: Path, folder: Path, limits: ZipLimits) -> Path:
+    """The archive's .ifc member written to `folder`, refused as soon as it outgrows `limits`."""
+    try:
         with zipfile.ZipFile(path) as archive:
-            members = [n for n in archive.namelist() if n.lower().endswith(".ifc")]
+            members = [m for m in archive.infolist() if m.filename.lower().endswith(".ifc") and not m.is_dir()]
             if not members:
                 raise ValueError(f"{path}: the zip archive holds no .ifc file")
-            with archive.open(members[0]) as fh:
-                _check_step_text(path, fh.read())
-    else:
-        with open(path, "rb") as fh:
-            head = fh.read(256)
-            fh.seek(max(0, path.stat().st_size - 256))
-            _check_step_text(path, head + fh.read())
+            member = members[0]
+            cap = min(limits.max_bytes, int(limits.max_ratio * max(member.compress_size, 1)))
+            if member.file_size > cap:
+                raise ValueError(_too_big(path, member.filename, member.file_size, limits))
+            target = folder / "model.ifc"
+            written = 0
+            with archive.open(member) as source, open(target, "wb") as sink:
+                while block := source.read(1 << 20):
+                    written += len(block)
+                    if written > cap:  # the declared size lied
+                        raise ValueError(_too_big(path, member.filename, written, limits))
+                    sink.write(block)
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, NotImplementedError) as exc:
+        raise ValueError(f"{path}: broken zip archive: {exc}") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot expand the archive: {exc}") from None
+    return target
+
+
+def _too_big(path: Path, member: str, size: int, limits: ZipLimits) -> str:
+    return (f"{path}: {member} expands to more than {size / 2**20:.0f} MiB, beyond the limit of "
+            f"{limits.max_bytes / 2**20:.0f} MiB or {limits.max_ratio:g}x its compressed size "
+            "(raise [model] ifczip_max_mb / ifczip_max_ratio if the file is genuine)")
+
+
+def _parse_ifc(path: Path, text_path: Path):
+    """ifcopenshell's parse of text_path (the file, or the expanded member of `path`), with every
+    syntax error it logs turned into a ValueError naming `path`."""
+    import json
+
+    import ifcopenshell
+    import ifcopenshell.ifcopenshell_wrapper as wrapper
+
+    with open(text_path, "rb") as fh:
+        head = fh.read(256)
+        fh.seek(max(0, text_path.stat().st_size - 256))
+        _check_step_text(path, head + fh.read())
+    ifcopenshell.get_log()  # drop what earlier opens logged
+    wrapper.set_log_format_json()  # messages go to get_log() instead of stderr
     try:
-        model = ifcopenshell.open(str(path))
+        model = ifcopenshell.open(str(text_path))
     except Exception as exc:  # ifcopenshell raises several unrelated types for broken files
         raise ValueError(f"{path}: cannot parse IFC: {type(exc).__name__}: {exc}".rstrip(": ")) from None
+    finally:
+        logged = ifcopenshell.get_log()
+        wrapper.set_log_format_text()
+    errors = []
+    for line in logged.splitlines():
+        try:
+            message = json.loads(line)
+        except ValueError:
+            continue
+        if message.get("level") == "error":
+            errors.append(str(message.get("message", "")))
+    if errors:
+        more = f" (and {len(errors) - 1} more errors)" if len(errors) > 1 else ""
+        raise ValueError(f"{path}: cannot parse IFC: {errors[0]}{more}")
     schema = model.schema_identifier if hasattr(model, "schema_identifier") else model.schema
     if not any(str(schema).upper().startswith(s) for s in SUPPORTED_SCHEMAS):
         raise ValueError(f"{path}: IFC schema {schema!r} is not supported (supported: {SUPPORTED_SCHEMAS})")
@@ -154,7 +225,7 @@ class _Element:
 def _read_one(path: Path, settings: IngestSettings) -> dict[str, _Element]:
     import ifcopenshell.geom
 
-    model = open_ifc(path)
+    model = open_ifc(path, settings.zip_limits)
     elements = physical_elements(model)
     out: dict[str, _Element] = {}
     geometry: dict[str, tuple[np.ndarray, np.ndarray]] = {}

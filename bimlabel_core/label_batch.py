@@ -1,8 +1,11 @@
-"""Label a batch of photos of one observation: render, extract labels, write PNGs, crops, overlays.
+"""Label a batch of photos of one observation: check each decodes, render, extract labels, write PNGs,
+crops, overlays.
 
 A batch is described by a LabelJob (bimlabel_core.label_job); its output is a folder written
-atomically: records.json, its summary (bimlabel_core.batch_summary) and per-photo PNGs, so a rerun with
-the same inputs reads the folder instead of rendering.
+atomically: records.json, its summary (bimlabel_core.batch_summary) and per-photo PNGs named by
+bimlabel_core.output_names, so a rerun with the same inputs reads the folder instead of rendering. A
+photo that fails (no pose, a size unlike its camera's, pixels that do not decode) is listed in
+records["failed"] with a reason naming it, and nothing is written for it; the others are labelled.
 """
 
 from __future__ import annotations
@@ -11,12 +14,16 @@ import json
 import queue
 import sys
 import threading
+from collections import deque
+from collections.abc import Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
+from bimlabel_core.atomic_files import write_folder_atomically
 from bimlabel_core.batch_summary import RECORDS_FILE, SUMMARY_FILE, summary_bytes
-from bimlabel_core.cache import file_digest, read_cached_model, write_atomically
+from bimlabel_core.cache import file_digest, read_cached_model
 from bimlabel_core.coco import LabelFilter
 from bimlabel_core.dataset import (
     instance_png_table,
@@ -25,11 +32,12 @@ from bimlabel_core.dataset import (
     write_label_pngs,
     write_overlay_jpg,
 )
-from bimlabel_core.image_header import image_size, read_photo
+from bimlabel_core.image_header import check_photo_decodes, image_size, read_photo
 from bimlabel_core.kernel_threads import photo_compute_slot
 from bimlabel_core.label_job import LabelJob, posed_images_by_name
 from bimlabel_core.labels import extract_labels
 from bimlabel_core.malloc_heap import release_free_heap
+from bimlabel_core.output_names import crop_prefix, label_png_name, overlay_name
 from bimlabel_core.parquet_tables import read_parquet
 from bimlabel_core.render.base import Scene, file_priority, get_renderer
 from bimlabel_core.scratch_buffers import ScratchBuffers
@@ -50,6 +58,12 @@ for _scratch in _SCRATCH:
     _PHOTO_SLOTS.put(_scratch)  # a photo in flight holds one; its buffers serve the next photo
 _DECODE_SLOT = threading.Lock()
 """One photo decoded (overlay, crops) at a time per process: a 20 MP photo is 60 MB as pixels."""
+CHECKS_AHEAD = 2
+"""Photos of a batch whose decode check is queued ahead of the one being labelled, on the batch's one
+check thread: the next photos are checked on another core while one renders."""
+_CHECK_SLOTS = threading.BoundedSemaphore(2)
+"""Decode checks running at once per process, whatever the number of batch threads: each holds a
+photo's file (~8 MB for a 20 MP JPEG), and for a PNG or TIFF its full-size grey pixels (20 MB)."""
 _MODELS: dict[str, object] = {}
 _RENDERERS: dict[tuple, object] = {}
 
@@ -113,42 +127,65 @@ def run_label_job(job: LabelJob, out_folder: Path) -> dict:
     records = {"images": [], "failed": []}
 
     def write(tmp: Path) -> None:
-        for name in job.image_names:
-            scratch = _PHOTO_SLOTS.get()
-            try:
-                records["images"].append(_label_one(job, name, poses, renderer, labelled, semantic_table,
-                                                    category_of, guid, ifc_class, label_filter, tmp, scratch))
-            except ValueError as exc:
-                records["failed"].append([name, str(exc)])
-            finally:
-                _PHOTO_SLOTS.put(scratch)
-                release_free_heap()  # what the photo's buffers left free in the heap (malloc_heap)
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="decode-check")
+        try:
+            checks = decode_checks(pool, [Path(job.images_dir) / name for name in job.image_names], CHECKS_AHEAD)
+            for name, decodes in zip(job.image_names, checks, strict=True):
+                scratch = _PHOTO_SLOTS.get()
+                try:
+                    records["images"].append(_label_one(job, name, poses, renderer, labelled, semantic_table,
+                                                        category_of, guid, ifc_class, label_filter, tmp, scratch,
+                                                        decodes))
+                except ValueError as exc:
+                    records["failed"].append([name, str(exc)])
+                finally:
+                    _PHOTO_SLOTS.put(scratch)
+                    release_free_heap()  # what the photo's buffers left free in the heap (malloc_heap)
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)  # a batch that stopped early: its queued checks
         (tmp / RECORDS_FILE).write_text(json.dumps(records, sort_keys=True, separators=(",", ":")))
         (tmp / SUMMARY_FILE).write_bytes(summary_bytes(records))
 
-    write_atomically(out_folder, write)
+    write_folder_atomically(out_folder, write)
     return records
 
 
-def _decorate(job, name, photo, kept, chosen, category_of, guid, stem, tmp: Path) -> None:
-    """The overlay and the crops of one photo (the only steps that decode it)."""
+def decode_checks(pool: ThreadPoolExecutor, photos: Iterable[Path], ahead: int) -> Iterator[Future[None]]:
+    """Per photo, in order, the future of its decode check (image_header.check_photo_decodes), each put
+    on `pool` `ahead` photos before it is handed out: a consumer that waits for one photo's result finds
+    the next ones already queued. Its result raises the check's ValueError."""
+    pending: deque[Future[None]] = deque()
+    for photo in photos:
+        pending.append(pool.submit(_check_decodes, photo))
+        if len(pending) > ahead:
+            yield pending.popleft()
+    while pending:
+        yield pending.popleft()
+
+
+def _check_decodes(photo: Path) -> None:
+    with _CHECK_SLOTS:
+        check_photo_decodes(photo)
+
+
+def _decorate(job, name, photo, kept, chosen, category_of, guid, tmp: Path) -> None:
+    """The overlay and the crops of one photo (the only steps that decode it at full size)."""
     image = read_photo(photo)
     if name in job.overlay_names:
         names = [f"{category_of[e]} {guid[e][:6]}" for e in kept]
-        write_overlay_jpg(image, chosen, names, tmp / "overlays" / f"{stem}.jpg")
-    if job.crops:
-        write_crops(image, chosen, [category_of[e] for e in kept], tmp, stem.replace("/", "__"),
+        write_overlay_jpg(image, chosen, names, tmp / "overlays" / overlay_name(name))
+    if job.crops:  # write_crops names them <stem>_<key>.jpg: the stem is the prefix less its "_"
+        write_crops(image, chosen, [category_of[e] for e in kept], tmp, crop_prefix(name)[:-1],
                     [guid[e] for e in kept], margin=job.crop_margin)
 
 
-def _stem(name: str) -> str:
-    return name.rsplit(".", 1)[0]
-
-
 def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of, guid, ifc_class,
-               label_filter, tmp: Path, scratch: ScratchBuffers) -> dict:
+               label_filter, tmp: Path, scratch: ScratchBuffers, decodes: Future[None]) -> dict:
+    """One photo's record, its label PNGs written; ValueError naming it when it cannot be labelled.
+    decodes: the photo's decode check, waited for after the render and before anything is written."""
     if name not in poses:
         raise ValueError(f"{name}: no pose in {job.cameras_path}")
+    png_name = label_png_name(name)
     pose = poses[name]
     photo = Path(job.images_dir) / name
     width, height = image_size(photo)
@@ -164,14 +201,14 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
         sized = [e for e in wanted if label_filter.keeps(labels[e], labels[e].area_px)]
         full = renderer.full_silhouette_px(pose.camera, pose.cam_from_world, sized, job.amodal_margin) \
             if sized else {}
+    decodes.result()  # raises the check's ValueError (naming the photo) when its pixels do not decode
     kept = sorted((e for e in sized if label_filter.keeps(labels[e], full[e])), key=lambda e: guid[e])
-    stem = _stem(name)
     table = semantic_table.copy()
     filtered = np.setdiff1d(np.array(wanted, np.int64), np.array(kept, np.int64))
     table[filtered] = UNLABELLED_SEMANTIC
-    write_label_pngs(index, [(semantic_png_table(table), tmp / "semantic" / f"{stem}.png"),
+    write_label_pngs(index, [(semantic_png_table(table), tmp / "semantic" / png_name),
                              (instance_png_table({e: k + 1 for k, e in enumerate(kept)}, len(table)),
-                              tmp / "instances" / f"{stem}.png")])
+                              tmp / "instances" / png_name)])
     chosen = [labels[e] for e in kept]
     ties = []
     if name in job.overlay_names:  # the sample photos also list the pixels a depth tie decided
@@ -188,7 +225,7 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
         ties = [[guid[a], guid[b], int(n)] for (a, b), n in zip(pairs.T, counts, strict=True) if a >= 0 and b >= 0]
     if name in job.overlay_names or job.crops:
         with _DECODE_SLOT:
-            _decorate(job, name, photo, kept, chosen, category_of, guid, stem, tmp)
+            _decorate(job, name, photo, kept, chosen, category_of, guid, tmp)
     return {
         "name": name, "width": width, "height": height,
         "labels": [{"element": int(e), "ifc_guid": guid[e], "ifc_class": ifc_class[e],

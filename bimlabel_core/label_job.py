@@ -12,6 +12,10 @@ from bimlabel_core.cache import digest_of, file_digest
 from bimlabel_core.poses import read_camera_table
 from bimlabel_core.render.base import DEFAULT_AMODAL_MARGIN, TIE_TOLERANCE_M
 
+BATCH_VERSION = 2
+"""Bump when what a batch folder holds changes (2: files named by the whole photo name, every photo
+checked to decode), so folders of older code are labelled again."""
+
 
 @dataclass(frozen=True)
 class LabelJob:
@@ -41,6 +45,9 @@ class LabelJob:
     crops: bool = False
     """Write a classification crop per label (decodes every photo)."""
     crop_margin: float = 0.1
+    photo_versions: tuple[tuple[str, str], ...] = ()
+    """(photo name, "size:modified time" as listed) of the batch's photos: a photo replaced in its
+    folder (or on the server) labels its batch again (its decode check, overlay and crops)."""
 
     def cache_key(self) -> str:
         """Hash of everything the output depends on (file contents, not their paths or mtimes)."""
@@ -48,7 +55,7 @@ class LabelJob:
         for name in ("states_path", "cameras_path", "images_dir", "model_folder"):
             fields.pop(name)
         return digest_of({
-            "fields": fields, "model": Path(self.model_folder).name,
+            "version": BATCH_VERSION, "fields": fields, "model": Path(self.model_folder).name,
             "states": file_digest([self.states_path]), "cameras": self._camera_rows(),
         })
 

@@ -3,8 +3,10 @@
 Every error is a ValueError that starts with the site file's path and names the key that is wrong,
 e.g. ``site.toml: observations[2].date: 'June' is not a date (expected YYYY-MM-DD)``. Local paths are
 resolved against the site file's folder; URLs (``smb://``, ``sftp://``, ``s3://``, ``file://``) are
-kept as written. Secrets never come from the file: ``[storage.<protocol>]`` names environment
-variables (``password_env = "VAR"``), which :func:`bimlabel_core.fetch.storage_options_for` reads.
+kept as written. Secrets never come from the file: an option of a ``[storage.<protocol>]`` table
+(at any depth) whose name contains one of :data:`SECRET_WORDS` is refused, and ``<option>_env =
+"VAR"`` names the environment variable holding it, which :func:`bimlabel_core.fetch.storage_options_for`
+reads at the same depth.
 """
 
 from __future__ import annotations
@@ -26,8 +28,14 @@ from bimlabel_core.registration import decompose_similarity
 
 URL_SCHEMES = ("smb", "sftp", "s3", "file")
 """fsspec protocols a location may use; anything else without ``://`` is a local path."""
-SECRET_OPTIONS = ("password", "passphrase", "secret", "token", "key")
-"""Storage options refused in the file: write ``<option>_env = "VARIABLE"`` instead."""
+SECRET_WORDS = ("password", "passphrase", "secret", "token", "key")
+"""A storage option whose name contains one of these (any case, any depth) is a secret: refused in the
+file (write ``<option>_env = "VARIABLE"`` instead), never logged. A true/false value is not a secret
+(paramiko's ``look_for_keys = false``)."""
+NOT_SECRET_OPTIONS = ("host_key_policy",)
+"""Options whose names contain a secret word but whose values are not secrets (fsspec SFTP's policy for
+unknown host keys: "auto_add", "warning" or "reject")."""
+ENV_SUFFIX = "_env"
 NAME_PATTERN = re.compile(r"[a-z0-9_-]+")
 ENV_NAME_PATTERN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _URL_PATTERN = re.compile(r"([A-Za-z][A-Za-z0-9+.-]*)://")
@@ -35,12 +43,20 @@ _DATE_PATTERN = re.compile(r"\d{4}-\d{2}-\d{2}")
 
 SegmentationFormat = Literal["rle", "polygon"]
 SplitBy = Literal["image", "observation"]
+PhotoPlacement = Literal["copy", "symlink"]
 RegistrationMethod = Literal["identity", "gcp", "matrix", "ifc_map_conversion"]
 
 
 def is_url(location: str) -> bool:
     """True for ``scheme://...`` locations, False for local paths."""
     return _URL_PATTERN.match(location) is not None
+
+
+def is_secret_option(name: str) -> bool:
+    """True for a storage option name that holds a secret (contains one of SECRET_WORDS, any case, and is
+    not one of NOT_SECRET_OPTIONS)."""
+    lowered = name.lower()
+    return lowered not in NOT_SECRET_OPTIONS and any(word in lowered for word in SECRET_WORDS)
 
 
 def protocol_of(location: str) -> str:
@@ -97,9 +113,11 @@ class StorageConfig:
     protocol: str
     """One of URL_SCHEMES."""
     options: Mapping[str, Any] = field(default_factory=dict)
-    """Plain fsspec options (host, port, username, timeout, ...); never a secret."""
+    """Plain fsspec options (host, port, username, timeout, ...), nested tables as read-only mappings
+    (``client_kwargs``); never a secret."""
     secret_env: Mapping[str, str] = field(default_factory=dict)
-    """Option name -> environment variable holding its value, e.g. {'password': 'BIMLABEL_SMB_PASSWORD'}."""
+    """Dotted option path -> environment variable holding its value, e.g. {'password':
+    'BIMLABEL_SMB_PASSWORD', 'client_kwargs.aws_secret_access_key': 'AWS_SECRET'}."""
 
 
 @dataclass(frozen=True)
@@ -145,6 +163,29 @@ class RenderSettings:
 
 
 @dataclass(frozen=True)
+class DatasetConfig:
+    """``[dataset]``: how the dataset folder is made."""
+
+    photos: PhotoPlacement = "copy"
+    """How ``dataset/images/`` gets the user's photos: 'copy' (a copy-on-write clone where the file
+    system has one, else a plain copy) or 'symlink' (a link to the photo where it lies; the dataset
+    then depends on that folder). Never a hard link: editing the dataset must not edit the photos."""
+
+
+MIB = 1 << 20
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """``[model]``: limits on reading the IFC files."""
+
+    ifczip_max_bytes: int = 4096 * MIB
+    """An .ifczip member expanding beyond this many bytes is refused (site file: ``ifczip_max_mb``, MiB)."""
+    ifczip_max_ratio: float = 200.0
+    """...nor one whose expanded size exceeds this multiple of its compressed size (a zip bomb)."""
+
+
+@dataclass(frozen=True)
 class Site:
     """A whole site file, validated."""
 
@@ -165,6 +206,10 @@ class Site:
     labels: LabelSettings = LabelSettings()
     split: SplitSettings = SplitSettings()
     render: RenderSettings = RenderSettings()
+    dataset: DatasetConfig = DatasetConfig()
+    """``[dataset]``: how the dataset folder gets the photos."""
+    model: ModelConfig = ModelConfig()
+    """``[model]``: limits on reading the IFC files."""
 
     @property
     def base_dir(self) -> Path:
@@ -189,7 +234,9 @@ class Site:
 
 
 TOP_LEVEL_KEYS = ("name", "ifc", "schedule", "categories", "storage", "observations", "labels", "split",
-                  "render")
+                  "render", "dataset", "model")
+DATASET_KEYS = ("photos",)
+MODEL_KEYS = ("ifczip_max_mb", "ifczip_max_ratio")
 OBSERVATION_KEYS = ("date", "images", "reconstruction", "as_built", "registration")
 
 
@@ -229,6 +276,8 @@ def read_site(path: str | os.PathLike[str]) -> Site:
         labels=_labels(ctx, data.get("labels", {})),
         split=_split(ctx, data.get("split", {})),
         render=_render(ctx, data.get("render", {})),
+        dataset=_dataset(ctx, data.get("dataset", {})),
+        model=_model(ctx, data.get("model", {})),
     )
 
 
@@ -359,23 +408,53 @@ def _storage(ctx: _Context, value: Any) -> dict[str, StorageConfig]:
         key = f"storage.{protocol}"
         if not isinstance(table, dict):
             raise ctx.error(key, f"expected a table of fsspec options, got {table!r}")
-        options: dict[str, Any] = {}
         secret_env: dict[str, str] = {}
-        for name, option in table.items():
-            if name in SECRET_OPTIONS:
-                raise ctx.error(f"{key}.{name}", f"secrets are not read from the site file; write {name}_env "
-                                                 "= \"VARIABLE\" and set that environment variable")
-            if name.endswith("_env") and len(name) > 4:
-                if not isinstance(option, str) or ENV_NAME_PATTERN.fullmatch(option) is None:
-                    raise ctx.error(f"{key}.{name}", f"expected an environment variable name, got {option!r}")
-                secret_env[name[:-4]] = option
-            else:
-                options[name] = option
-        for name in secret_env:
-            if name in options:
-                raise ctx.error(f"{key}.{name}", f"given both directly and as {name}_env; keep one")
-        storage[protocol] = StorageConfig(protocol, MappingProxyType(options), MappingProxyType(secret_env))
+        options = _storage_table(ctx, table, key, (), secret_env, inside_secret=False)
+        storage[protocol] = StorageConfig(protocol, options, MappingProxyType(secret_env))
     return storage
+
+
+def _storage_table(ctx: _Context, table: dict[str, Any], key: str, path: tuple[str, ...],
+                   secret_env: dict[str, str], inside_secret: bool) -> Mapping[str, Any]:
+    """The plain options of one (nested) storage table; its ``<name>_env`` entries go to `secret_env`
+    under their dotted path. A secret-looking name (or any value inside a table of one) is refused."""
+    options: dict[str, Any] = {}
+    env_names: list[str] = []
+    for name, option in table.items():
+        dotted = f"{key}.{name}"
+        if "." in name or not name:
+            raise ctx.error(dotted, "an option name must not be empty or contain '.'")
+        if name.endswith(ENV_SUFFIX) and len(name) > len(ENV_SUFFIX):
+            if not isinstance(option, str) or ENV_NAME_PATTERN.fullmatch(option) is None:
+                raise ctx.error(dotted, f"expected an environment variable name, got {option!r}")
+            secret_env[".".join((*path, name[:-len(ENV_SUFFIX)]))] = option
+            env_names.append(name[:-len(ENV_SUFFIX)])
+        elif isinstance(option, dict):
+            options[name] = _storage_table(ctx, option, dotted, (*path, name), secret_env,
+                                           inside_secret or is_secret_option(name))
+        elif (inside_secret or is_secret_option(name)) and not isinstance(option, bool):
+            raise ctx.error(dotted, f"secrets are not read from the site file; write {name}{ENV_SUFFIX} "
+                                    "= \"VARIABLE\" and set that environment variable")
+        else:
+            options[name] = option
+    for name in env_names:
+        if name in options:
+            raise ctx.error(f"{key}.{name}", f"given both directly and as {name}{ENV_SUFFIX}; keep one")
+    return MappingProxyType(options)
+
+
+def _dataset(ctx: _Context, value: Any) -> DatasetConfig:
+    ctx.check_keys(value, "dataset", DATASET_KEYS)
+    return DatasetConfig(
+        photos=_choice(ctx, value, "dataset", "photos", DatasetConfig.photos, get_args(PhotoPlacement)),
+    )
+
+
+def _model(ctx: _Context, value: Any) -> ModelConfig:
+    ctx.check_keys(value, "model", MODEL_KEYS)
+    max_mb = _int(ctx, value, "model", "ifczip_max_mb", ModelConfig.ifczip_max_bytes // MIB, minimum=1)
+    max_ratio = _int(ctx, value, "model", "ifczip_max_ratio", int(ModelConfig.ifczip_max_ratio), minimum=1)
+    return ModelConfig(ifczip_max_bytes=max_mb * MIB, ifczip_max_ratio=float(max_ratio))
 
 
 def _labels(ctx: _Context, value: Any) -> LabelSettings:

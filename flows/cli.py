@@ -9,6 +9,9 @@ import sys
 from pathlib import Path
 
 EXIT_OK, EXIT_PARTIAL, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_INTERNAL = 3
+"""An unexpected error (a bug): one line on stderr, the traceback in a log file (flows.run_log)."""
+EXIT_INTERRUPTED = 130
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,6 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
     label.add_argument("--seed", type=int, default=None, help="seed of the split (default: the site file's, 0)")
     label.add_argument("--batch-size", type=int, default=None, help="photos per render task (default 16)")
     label.add_argument("--quiet", action="store_true", help="only warnings and the final summary")
+    label.add_argument("--no-wait", action="store_true",
+                       help="when another run is writing the same OUT/<name>, exit 2 at once instead of waiting")
     label.add_argument("--dry-run", action="store_true",
                        help="check the site file, model, reconstructions and photos; render nothing")
     label.add_argument("--runner", choices=RUNNERS, default="threads",
@@ -53,7 +58,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     server = commands.add_parser("server", help="a local Prefect server in the background that runs reuse")
     server.add_argument("action", choices=["start", "stop", "status"])
-    server.add_argument("--port", type=int, default=4200)
+    server.add_argument("--port", type=int, default=4200,
+                        help="port on 127.0.0.1 (default 4200; start refuses a busy one)")
+    server.add_argument("--auth", action="store_true",
+                        help="start: ask every API request for basic auth, user:password from the environment "
+                             "variable PREFECT_SERVER_API_AUTH_STRING")
 
     demo = commands.add_parser("demo", help="make the sample site, run SfM, label, validate")
     demo.add_argument("--out", type=Path, default=Path("out"), help="output root (default: ./out)")
@@ -70,13 +79,34 @@ def main(argv: list[str] | None = None) -> int:
 
         limit_malloc_arenas()  # before any thread starts, so that they all share two arenas
         atexit.register(_exit_without_teardown)  # first registered, so it runs after Prefect's exit hooks
+    from flows.run_log import RunLog, one_line
+
+    args.run_log = RunLog(args.command)
     try:
         code = handler(args)
-    except ValueError as exc:
-        print(f"bimlabel {args.command}: error: {exc}", file=sys.stderr)
+    except (ValueError, OSError) as exc:  # bad input, or a file or folder that cannot be read or written
+        message = _os_error_line(exc) if isinstance(exc, OSError) else one_line(exc)
+        print(f"bimlabel {args.command}: error: {message}{args.run_log.hint()}", file=sys.stderr)
         code = EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print(f"bimlabel {args.command}: interrupted", file=sys.stderr)
+        code = EXIT_INTERRUPTED
+    except Exception as exc:  # a bug: one line here, the traceback in the log file
+        path = args.run_log.write_traceback(exc)
+        print(f"bimlabel {args.command}: internal error: {type(exc).__name__}: {one_line(exc)} "
+              f"(traceback in {path})", file=sys.stderr)
+        code = EXIT_INTERNAL
     _EXIT_CODE.append(code)
     return code
+
+
+def _os_error_line(exc: OSError) -> str:
+    """'PATH: reason' for an OSError with a file name, its one line otherwise."""
+    from flows.run_log import one_line
+
+    if exc.filename is not None and exc.strerror:
+        return f"{exc.filename}: {exc.strerror}"
+    return one_line(exc)
 
 
 _EXIT_CODE: list[int] = []
@@ -115,7 +145,7 @@ def _label(args: argparse.Namespace) -> int:
     from flows.task_runners import DASK_WORKERS, check_dask_scheduler, check_runner_options, check_workers_reach_api
 
     prefect_ready = None if args.dry_run else start_prefect(quiet=args.quiet)  # starts while inputs are checked
-    site = check_site_inputs(args.site, args.date or None, args.backend)
+    site = check_site_inputs(args.site, args.date or None, args.backend, out=args.out)
     check_runner_options(args.runner, args.dask_address, args.dask_workers)
     worker_hosts = check_dask_scheduler(args.dask_address) if args.dask_address else ()
     if args.dry_run:
@@ -124,13 +154,15 @@ def _label(args: argparse.Namespace) -> int:
         print(dry_run(site, args.date or None))
         return EXIT_OK
     prefect_ready(first_run=not (args.out / site.name / "cache").exists())
+    args.run_log.divert_run_errors()  # failed task and flow runs: their tracebacks to the log file
     if worker_hosts:
         check_workers_reach_api(args.dask_address, worker_hosts)
     from flows.label_site import label_site
 
     report = label_site(str(site.path), out=str(args.out.absolute()), dates=args.date or None,
                         backend=args.backend, seed=args.seed, batch_size=args.batch_size, runner=args.runner,
-                        dask_address=args.dask_address, dask_workers=args.dask_workers or DASK_WORKERS)
+                        dask_address=args.dask_address, dask_workers=args.dask_workers or DASK_WORKERS,
+                        wait_for_lock=not args.no_wait, preflight=False)
     return _print_report(report, args.out / site.name)
 
 
@@ -160,6 +192,7 @@ def _demo(args: argparse.Namespace) -> int:
     from flows.runtime import configure_prefect
 
     configure_prefect(quiet=True)
+    args.run_log.divert_run_errors()
     from flows.demo import run_demo
 
     report, summary = run_demo(args.out)
@@ -174,13 +207,16 @@ def _server(args: argparse.Namespace) -> int:
     from flows import server
 
     if args.action == "start":
-        print(f"Prefect server at {server.start(args.port)} (bimlabel label runs use it; "
+        url = server.start(args.port, auth=args.auth)
+        print(f"Prefect server at {url}{' with basic auth' if args.auth else ''} (bimlabel label runs use it; "
               "`bimlabel server stop` ends it)")
     elif args.action == "stop":
-        print("stopped" if server.stop() else "no server was running")
+        print({"stopped": "stopped", "not running": "no server was running",
+               "stale": "no server was running: the recorded process had exited or its pid now names another "
+                        "process, so nothing was signalled; its state file is removed"}[server.stop()])
     else:
-        url = server.running_server()
-        print(f"running at {url}" if url else "not running")
+        state = server.running_state()
+        print(f"running at {state.url}{' with basic auth' if state.auth else ''}" if state else "not running")
     return EXIT_OK
 
 

@@ -21,13 +21,15 @@ from bimlabel_core.batch_summary import is_labelled_batch
 from bimlabel_core.categories import CategoryConfig, read_category_config
 from bimlabel_core.dataset_writer import DatasetSettings
 from bimlabel_core.fetch import is_fetched
-from bimlabel_core.ifc_model import IngestSettings
+from bimlabel_core.ifc_model import IngestSettings, ZipLimits
 from bimlabel_core.label_job import LabelJob
+from bimlabel_core.preflight import check_site_inputs
+from bimlabel_core.run_lock import output_lock
 from bimlabel_core.schedule_cache import schedule_table
 from bimlabel_core.site import COMPUTED, is_url, read_site
 from flows.plain_parameters import plain_parameter_flow
 from flows.task_runners import DASK_WORKERS, THREAD_WORKERS, task_runner_for
-from tasks.fetch import fetch_photos, list_photos, local_input
+from tasks.fetch import fetch_photos, input_copy_path, list_photos, local_input
 from tasks.model import load_model_folder
 from tasks.poses import observation_cameras
 from tasks.render import cached_batches, label_batch, release_labelling_memory
@@ -96,7 +98,8 @@ def label_observation(site_file: str, site_name: str, date: str, model_folder: s
                        categories=categories, backend=backend, min_visible_px=site.labels.min_visible_px,
                        min_visib_fract=site.labels.min_visib_fract,
                        overlay_names=tuple(n for n in batch if n in overlays), crops=site.labels.crops,
-                       prefer=site.render.prefer, tie_tolerance_m=site.render.tie_tolerance_m)
+                       prefer=site.render.prefer, tie_tolerance_m=site.render.tie_tolerance_m,
+                       photo_versions=tuple((n, f"{listed[n].size}:{listed[n].modified_us}") for n in batch))
         labelled_before = job.batch_folder(batches_dir)
         if is_labelled_batch(labelled_before) and (not remote or all(is_fetched(listed[n], images_dir) for n in batch)):
             slots.append(str(labelled_before))  # nothing to fetch or render: no tasks of its own
@@ -110,7 +113,7 @@ def label_observation(site_file: str, site_name: str, date: str, model_folder: s
                                                     f"{site_name} {date}")])
     results = [next(earlier) if isinstance(slot, str) else next(labelled) for slot in slots]
     manifest = {
-        "date": date, "images_dir": images_dir, "batches": [r["folder"] for r in results],
+        "date": date, "images_dir": images_dir, "images_in_cache": remote, "batches": [r["folder"] for r in results],
         "photos": len(posed), "labelled_photos": sum(r["images"] for r in results),
         "labels": sum(r["labels"] for r in results),
         "failed": missing + [f for r in results for f in r["failed"]],
@@ -127,17 +130,55 @@ def label_observation(site_file: str, site_name: str, date: str, model_folder: s
 def label_site(site_file: str, out: str = "out", dates: list[str] | None = None, backend: str | None = None,
                seed: int | None = None, batch_size: int | None = None,
                runner: Literal["threads", "dask"] = "threads", dask_address: str | None = None,
-               dask_workers: int = DASK_WORKERS) -> dict:
+               dask_workers: int = DASK_WORKERS, wait_for_lock: bool = True, preflight: bool = True) -> dict:
     """Label a site: every observation, or only `dates`; the dataset always holds every observation
     whose results are in the cache (so a rerun of one date keeps the others). runner: where the photo
     batches run (flows.task_runners): threads in this process, or a Dask cluster (the scheduler at
-    dask_address, else a temporary local one of dask_workers processes for the whole run)."""
+    dask_address, else a temporary local one of dask_workers processes for the whole run).
+
+    One run at a time writes OUT/<name> (bimlabel_core.run_lock): wait_for_lock, wait for a run that
+    holds it, else fail at once naming it. preflight: parse every local input first, before anything
+    is written (the command line has done it already when it passes False)."""
     site = read_site(site_file)
     site_out = Path(out) / site.name
+    if preflight:
+        check_site_inputs(site, dates, site_out)
+
+    def waiting(holder: str) -> None:
+        get_run_logger().warning("%s: waiting for the run that holds it (%s)", site_out, holder)
+
+    with output_lock(site_out, wait=wait_for_lock, on_wait=waiting):
+        try:
+            return _label_site(site, site_out, dates, backend, seed, batch_size, runner, dask_address, dask_workers)
+        except ValueError as exc:  # a remote input's problem names its URL, not its copy in the cache
+            named = _name_remote_inputs(str(exc), site, site_out / "cache")
+            if named == str(exc):
+                raise
+            raise ValueError(named) from None
+
+
+def _name_remote_inputs(message: str, site, cache: Path) -> str:
+    """`message` with each copy of a remote input (tasks.fetch.input_copy_path) replaced by its URL."""
+    import re
+
+    locations = [*site.ifc, site.schedule, site.categories]
+    for observation in site.observations:
+        locations += [observation.reconstruction, observation.as_built]
+    by_folder = {input_copy_path(url, cache, "x").parent.name: url for url in locations if url and is_url(url)}
+    pattern = re.escape(str(cache / "inputs")) + r"/([0-9a-f]{16})/[^\s:]+"
+    return re.sub(pattern, lambda m: by_folder.get(m.group(1), m.group(0)), message)
+
+
+def _label_site(site, site_out: Path, dates: list[str] | None, backend: str | None, seed: int | None,
+                batch_size: int | None, runner: str, dask_address: str | None, dask_workers: int) -> dict:
+    """label_site's body, with the output's lock held."""
     cache = site_out / "cache"
-    config = read_category_config(site.categories) if site.categories else CategoryConfig()
+    config = read_category_config(local_input(site.categories, site, cache, "categories.toml")) \
+        if site.categories else CategoryConfig()
     ifc_paths = [local_input(p, site, cache, Path(p).name) for p in site.ifc]
-    model_folder = load_model_folder(ifc_paths, IngestSettings(categories=config), str(cache / "models"))
+    zip_limits = ZipLimits(site.model.ifczip_max_bytes, site.model.ifczip_max_ratio)
+    model_folder = load_model_folder(ifc_paths, IngestSettings(categories=config, zip_limits=zip_limits),
+                                     str(cache / "models"))
     schedule_path = local_input(site.schedule, site, cache, "schedule.csv") if site.schedule else None
     schedule = site_schedule(schedule_path, ifc_paths, model_folder, str(cache))
     backend = backend or site.render.backend
@@ -156,7 +197,7 @@ def label_site(site_file: str, out: str = "out", dates: list[str] | None = None,
             manifests.append(json.loads(path.read_text()))
     settings = DatasetSettings(categories=config.categories, ratios=site.split.ratios,
                                split_by=site.split.split_by, seed=site.split.seed if seed is None else seed,
-                               segmentation_format=site.labels.segmentation_format)
+                               segmentation_format=site.labels.segmentation_format, photos=site.dataset.photos)
     summary = write_site_dataset(site.name, manifests, settings, str(site_out))
     visibility = write_visibility(model_folder, manifests, str(site_out))
     clashes = write_clashes(model_folder, manifests, str(site_out))

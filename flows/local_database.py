@@ -8,6 +8,10 @@ that did that work leaves a note here: which revision this Prefect version broug
 The next temporary server skips both steps only while the note holds: the same Prefect version, the
 database at that revision, block types present. Anything else (another database in the environment or
 a profile, a new Prefect, a reset or deleted database) and Prefect does its full start.
+
+The home and the database hold every run's parameters and logs, so what bimlabel creates there is the
+user's alone: folders 0700, the database file 0600 (SQLite gives its -wal and -shm files the mode of
+the database file).
 """
 
 from __future__ import annotations
@@ -30,6 +34,52 @@ SKIP_START_WORK = {
 
 def prefect_home() -> Path:
     return Path(os.environ.get("PREFECT_HOME") or Path.home() / ".prefect").expanduser()
+
+
+def make_prefect_home() -> Path:
+    """prefect_home(), created (with any missing parent) mode 0700 when it is not there."""
+    return make_private_folder(prefect_home())
+
+
+def make_private_folder(folder: Path) -> Path:
+    """`folder`, each of it and its parents that is missing created mode 0700; existing ones are left
+    as they are."""
+    missing = [path for path in (folder, *folder.parents) if not path.exists()]
+    for path in reversed(missing):
+        try:
+            path.mkdir(mode=0o700)
+        except FileExistsError:  # another process made it at the same moment
+            pass
+    if not folder.is_dir():
+        raise ValueError(f"{folder}: is not a folder")
+    return folder
+
+
+def prepare_database() -> None:
+    """Before a server starts: create Prefect's default database as an empty file of mode 0600 when it
+    is missing (SQLite keeps the mode of the file it opens, and gives it to its -wal and -shm files)."""
+    database = default_database()
+    if database is None or database.exists():
+        return
+    try:
+        os.close(os.open(database, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+    except FileExistsError:
+        pass
+
+
+def protect_database() -> None:
+    """Once a server answers: take group and others' access off the default database's files (one
+    made before prepare_database, by an older bimlabel or by Prefect itself, may have the umask's mode)."""
+    database = default_database()
+    if database is None:
+        return
+    for path in (database, database.with_name(f"{database.name}-wal"), database.with_name(f"{database.name}-shm")):
+        try:
+            mode = path.stat().st_mode & 0o777
+            if mode & 0o077:
+                path.chmod(mode & 0o700)
+        except FileNotFoundError:
+            pass
 
 
 def default_database() -> Path | None:

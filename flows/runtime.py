@@ -34,13 +34,15 @@ def start_prefect(quiet: bool = False) -> Callable[[], None]:
     if "PREFECT_API_URL" not in os.environ:
         from flows import server
 
-        url = server.running_server()
-        if url:
-            os.environ["PREFECT_API_URL"] = url
+        state = server.running_state()
+        if state is not None:
+            os.environ["PREFECT_API_URL"] = state.url
+            os.environ.update(server.client_settings_for(state.auth))  # a server started with --auth
         else:
             temporary = server.TemporaryServer()
             atexit.register(temporary.stop)  # registered before Prefect's exit hooks, so it runs after them
             os.environ["PREFECT_API_URL"] = temporary.api_url  # read by Prefect's settings at its import
+            os.environ.update(server.client_settings_for(temporary.auth))
         os.environ.setdefault("PREFECT_API_SSL_CERT_FILE", str(_plain_http_ca_bundle()))
 
     def ready(first_run: bool = False) -> None:
@@ -87,9 +89,9 @@ def _plain_http_ca_bundle() -> Path:
     import certifi
 
     from bimlabel_core.atomic_files import write_bytes_atomically
-    from flows.local_database import prefect_home
+    from flows.local_database import make_prefect_home
 
-    path = prefect_home() / "bimlabel-plain-http-ca.pem"
+    path = make_prefect_home() / "bimlabel-plain-http-ca.pem"
     if not path.is_file():
         text = Path(certifi.where()).read_text()
         end = "-----END CERTIFICATE-----"
@@ -125,9 +127,10 @@ def dry_run(site, dates: list[str] | None) -> str:
     return "\n".join(lines)
 
 
-def check_site_inputs(site_file: Path, dates: list[str] | None, backend: str | None):
-    """The site file, validated, with every local input it names present; ValueError (exit 2, nothing
-    written) naming the file and the problem otherwise. Remote inputs are checked when fetched."""
+def check_site_inputs(site_file: Path, dates: list[str] | None, backend: str | None, out: Path | None = None):
+    """The site file, validated, with every local input it names present and, with `out` given, parsed
+    (bimlabel_core.preflight, against the caches under OUT/<name>); ValueError (exit 2, nothing
+    written) naming the file and the problem otherwise. Remote inputs are parsed when fetched."""
     from bimlabel_core.render import BACKENDS
     from bimlabel_core.site import is_url, read_site
 
@@ -152,4 +155,8 @@ def check_site_inputs(site_file: Path, dates: list[str] | None, backend: str | N
         for url in remote:
             if not list_images(url, storage_options_for(url, site)):
                 raise ValueError(f"{site.path}: {url}: no photos there")
+    if out is not None:
+        from bimlabel_core.preflight import check_site_inputs as parse_site_inputs
+
+        parse_site_inputs(site, dates, Path(out) / site.name)
     return site

@@ -8,10 +8,21 @@ its own imports and checks, so the two start-ups overlap, and points PREFECT_API
 same Prefect app (flows.prefect_app) on the same database, with the UI off as in Prefect's ephemeral
 mode, and it is stopped when the run ends. A run uses the background server instead when
 PREFECT_API_URL is not set and the server answers its health check.
+
+The background server is guarded for unattended (nightly) use. `start` binds its port itself and
+hands the listening socket to uvicorn, so a busy port is refused at once and no other program can
+answer the health check in the new server's place; it records the server's pid with that process's
+start time and command line, and `stop` signals the pid only while it still names that very process
+(the system reuses pids). The state file is written atomically, mode 0600. With `auth` the server asks
+every API request for HTTP basic auth, user:password taken from PREFECT_SERVER_API_AUTH_STRING in the
+environment; the state file records only that auth is on, and `client_settings_for` gives a run's
+Prefect client the same user:password.
 """
 
 from __future__ import annotations
 
+import base64
+import errno
 import json
 import os
 import signal
@@ -20,13 +31,44 @@ import subprocess
 import sys
 import time
 import urllib.request
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import BinaryIO, Literal
 
+from bimlabel_core.atomic_files import write_file_atomically
 from flows import local_database
 
 DEFAULT_PORT = 4200
 START_TIMEOUT_S = 90.0
 """How long a server may take to answer its health check (a first start migrates a new database)."""
+STOP_TIMEOUT_S = 30.0
+"""How long `stop` waits for the server to exit after SIGTERM."""
+SERVER_AUTH_VARIABLE = "PREFECT_SERVER_API_AUTH_STRING"
+"""user:password a server bimlabel starts asks for (Prefect's server setting)."""
+CLIENT_AUTH_VARIABLE = "PREFECT_API_AUTH_STRING"
+"""user:password Prefect's clients send (Prefect's client setting)."""
+
+StopOutcome = Literal["stopped", "stale", "not running"]
+
+_LOOPBACK = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+"""Health checks go straight to 127.0.0.1, never through an http_proxy (nor with its credentials)."""
+
+
+@dataclass(frozen=True)
+class ServerState:
+    """The background server as its state file records it."""
+
+    pid: int
+    """Its process, the leader of a session of its own."""
+    url: str
+    """Its API URL."""
+    auth: bool
+    """Whether it asks for basic auth (the user:password itself is never recorded)."""
+    started: str
+    """The process's start time (see _process_identity): a pid the system gave to another process
+    since has another start time."""
+    command: str
+    """The process's command line, its arguments joined by spaces."""
 
 
 def state_file() -> Path:
@@ -38,42 +80,233 @@ def state_file() -> Path:
     return base / "bimlabel" / "server.json"
 
 
-def _healthy(url: str, timeout_s: float = 0.5) -> bool:
-    try:
-        with urllib.request.urlopen(f"{url}/health", timeout=timeout_s) as response:
-            return response.status == 200
-    except OSError:
-        return False
+def running_state() -> ServerState | None:
+    """The background server's record while the recorded process still runs and answers its health
+    check; None otherwise (no record, or a stale one)."""
+    state = _read_state(state_file())
+    if state is None or not _is_recorded_process(state):
+        return None
+    return state if _healthy(state.url, auth_string=_client_auth_string() if state.auth else None) else None
 
 
 def running_server() -> str | None:
     """The API URL of the background server when it is up, else None."""
+    state = running_state()
+    return state.url if state is not None else None
+
+
+def client_settings_for(auth: bool) -> dict[str, str]:
+    """Environment a run's Prefect client needs for a server bimlabel started: for one with basic auth
+    on, PREFECT_API_AUTH_STRING from PREFECT_SERVER_API_AUTH_STRING (a PREFECT_API_AUTH_STRING already
+    set wins); nothing otherwise. ValueError when auth is on and neither variable is set."""
+    if not auth or os.environ.get(CLIENT_AUTH_VARIABLE):
+        return {}
+    value = os.environ.get(SERVER_AUTH_VARIABLE)
+    if not value:
+        raise ValueError(f"the Prefect server bimlabel started asks for basic auth: set {SERVER_AUTH_VARIABLE} "
+                         f"(or {CLIENT_AUTH_VARIABLE}) to its user:password")
+    return {CLIENT_AUTH_VARIABLE: value}
+
+
+def start(port: int = DEFAULT_PORT, timeout_s: float = START_TIMEOUT_S, auth: bool = False) -> str:
+    """Start the background server on 127.0.0.1:port (or find it running); its API URL. auth: basic
+    auth on every API request, user:password from PREFECT_SERVER_API_AUTH_STRING. ValueError when the
+    port is busy, the server does not come up, or the one running has auth the other way."""
+    auth_string = _server_auth_string() if auth else None
+    running = running_state()
+    if running is not None:
+        if running.auth != auth:
+            raise ValueError(f"the server at {running.url} runs with basic auth {'on' if running.auth else 'off'}: "
+                             "stop it first (`bimlabel server stop`)")
+        return running.url
+    path = state_file()
+    log_path = path.with_name("server.log")
+    url = f"http://127.0.0.1:{port}/api"
+    with _listening_socket(port) as listening:  # this process's copy closes once uvicorn has its own
+        local_database.make_private_folder(path.parent)
+        local_database.make_prefect_home()
+        local_database.prepare_database()
+        with _open_log(log_path, append=True) as log:  # host and port: where the UI sends its API calls
+            process = _launch(listening, temporary=False, log=log, auth_string=auth_string,
+                              settings={"PREFECT_SERVER_API_HOST": "127.0.0.1", "PREFECT_SERVER_API_PORT": str(port)})
+    _wait_healthy(process, url, log_path, timeout_s, auth_string)
+    identity = _process_identity(process.pid)
+    if identity is None:
+        raise ValueError(f"the Prefect server exited at start (see {log_path})")
+    local_database.protect_database()
+    local_database.record_started()
+    _write_state(path, ServerState(pid=process.pid, url=url, auth=auth, started=identity[0], command=identity[1]))
+    return url
+
+
+def stop(timeout_s: float = STOP_TIMEOUT_S) -> StopOutcome:
+    """End the background server: SIGTERM to its process group, then wait until it has exited.
+    "not running" when none is recorded; "stale" when the recorded process is no longer the server (it
+    exited, or its pid names another process now): nothing is signalled and the state file is removed.
+    ValueError when the server does not exit within timeout_s (its state file is kept)."""
     path = state_file()
     if not path.is_file():
-        return None
+        return "not running"
+    state = _read_state(path)
+    if state is None or not _is_recorded_process(state):
+        path.unlink(missing_ok=True)
+        return "stale"
     try:
-        state = json.loads(path.read_text())
-    except ValueError:
+        os.killpg(state.pid, signal.SIGTERM)
+    except ProcessLookupError:
+        pass
+    deadline = time.monotonic() + timeout_s
+    while not _has_exited(state):
+        if time.monotonic() > deadline:
+            raise ValueError(f"the Prefect server (pid {state.pid}) did not exit within {timeout_s:.0f} s of "
+                             f"SIGTERM; {path} is kept")
+        time.sleep(0.05)
+    path.unlink(missing_ok=True)
+    return "stopped"
+
+
+def _read_state(path: Path) -> ServerState | None:
+    """The record in `path`; None when there is none, or it is not one this version wrote (an older
+    one lacks the process's start time and command line, so its pid cannot be trusted)."""
+    try:
+        data = json.loads(path.read_text())
+        return ServerState(pid=int(data["pid"]), url=str(data["url"]), auth=data["auth"] is True,
+                           started=str(data["started"]), command=str(data["command"]))
+    except (OSError, ValueError, KeyError, TypeError):
         return None
-    if _healthy(state["url"]):
-        return state["url"]
-    return None
 
 
-def _launch(port: int, temporary: bool, log, settings: dict[str, str] | None = None) -> subprocess.Popen:
-    """uvicorn serving flows.prefect_app on 127.0.0.1:port, with `settings` added to its environment.
-    The background server gets a session of its own (it outlives the command that started it); a
-    temporary one stays in the run's process group and, on Linux, is sent SIGTERM by the kernel when
-    the run dies, even by SIGKILL."""
+def _write_state(path: Path, state: ServerState) -> None:
+    """The record, written atomically, mode 0600 from its first byte."""
+
+    def write(tmp: Path) -> None:
+        with os.fdopen(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600), "wb") as fh:
+            fh.write(json.dumps(asdict(state), sort_keys=True).encode())
+
+    write_file_atomically(path, write)
+
+
+def _is_recorded_process(state: ServerState) -> bool:
+    return _process_identity(state.pid) == (state.started, state.command)
+
+
+def _process_identity(pid: int) -> tuple[str, str] | None:
+    """(start time, command line) of the live process `pid`; None when there is none, or a zombie. On
+    Linux the start time is /proc/<pid>/stat's field 22 (clock ticks after boot), elsewhere ps's."""
+    if sys.platform != "linux":
+        return _ps_identity(pid)
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        arguments = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return None
+    fields = stat.rsplit(")", 1)[1].split()  # after the name in parentheses, which may hold anything
+    if fields[0] in ("Z", "X"):  # field 3, the state: a zombie, or dead
+        return None
+    return fields[19], " ".join(arg.decode(errors="replace") for arg in arguments if arg)
+
+
+def _has_exited(state: ServerState) -> bool:
+    """Whether the recorded process has exited, to the last of its threads: its leader is a zombie while
+    the others still exit, holding the process's files (the server's port)."""
+    if sys.platform != "linux":
+        identity = _ps_identity(state.pid)
+        return identity is None or identity[0] != state.started
+    try:
+        fields = Path(f"/proc/{state.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        threads = os.listdir(f"/proc/{state.pid}/task")
+    except OSError:  # reaped
+        return True
+    if fields[19] != state.started:  # reaped, and the pid given to another process
+        return True
+    return fields[0] in ("Z", "X") and threads == [str(state.pid)]
+
+
+def _ps_identity(pid: int) -> tuple[str, str] | None:
+    """_process_identity from ps(1), for systems without /proc."""
+    listed = subprocess.run(["ps", "-ww", "-o", "lstart=", "-o", "stat=", "-o", "command=", "-p", str(pid)],
+                            capture_output=True, text=True, env={**os.environ, "LC_ALL": "C"})
+    fields = listed.stdout.split(maxsplit=6)  # lstart is five words: "Mon Jan  1 00:00:00 2024"
+    if listed.returncode != 0 or len(fields) < 7 or fields[5].startswith("Z"):
+        return None
+    return " ".join(fields[:5]), fields[6].strip()
+
+
+def _server_auth_string() -> str:
+    value = os.environ.get(SERVER_AUTH_VARIABLE, "")
+    if not value:
+        raise ValueError(f"basic auth takes its user:password from the environment, never the command line: "
+                         f"set {SERVER_AUTH_VARIABLE}")
+    if ":" not in value:
+        raise ValueError(f"{SERVER_AUTH_VARIABLE} must have the form user:password")
+    return value
+
+
+def _client_auth_string() -> str | None:
+    return os.environ.get(CLIENT_AUTH_VARIABLE) or os.environ.get(SERVER_AUTH_VARIABLE) or None
+
+
+def _healthy(url: str, timeout_s: float = 0.5, auth_string: str | None = None) -> bool:
+    """Whether the API at `url` answers /health (with basic auth when auth_string is given: Prefect
+    3.9 lets /health through without it, other versions may not)."""
+    headers = {}
+    if auth_string:
+        headers["Authorization"] = "Basic " + base64.b64encode(auth_string.encode()).decode()
+    try:
+        with _LOOPBACK.open(urllib.request.Request(f"{url}/health", headers=headers), timeout=timeout_s) as answer:
+            return answer.status == 200
+    except OSError:
+        return False
+
+
+def _listening_socket(port: int) -> socket.socket:
+    """A socket listening on 127.0.0.1:port, for uvicorn's --fd; ValueError when the port is busy. A
+    health check reaching it before uvicorn serves waits in its queue, and is answered as uvicorn starts."""
+    if not 1 <= port <= 65535:
+        raise ValueError(f"port {port}: not a TCP port (1 to 65535)")
+    listening = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    listening.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn: TIME_WAIT does not block
+    try:
+        listening.bind(("127.0.0.1", port))
+        listening.listen(2048)  # uvicorn's backlog
+    except OSError as exc:
+        listening.close()
+        if exc.errno == errno.EADDRINUSE:
+            raise ValueError(f"port {port} on 127.0.0.1 is busy (another program listens there): "
+                             "choose another with --port") from None
+        raise ValueError(f"port {port} on 127.0.0.1 cannot be used: {exc.strerror}") from None
+    return listening
+
+
+def _open_log(path: Path, append: bool) -> BinaryIO:
+    """The server's log file, created mode 0600."""
+    flags = os.O_WRONLY | os.O_CREAT | (os.O_APPEND if append else os.O_TRUNC)
+    return os.fdopen(os.open(path, flags, 0o600), "ab" if append else "wb")
+
+
+def _launch(listening: socket.socket | int, temporary: bool, log: BinaryIO, auth_string: str | None,
+            settings: dict[str, str] | None = None) -> subprocess.Popen:
+    """uvicorn serving flows.prefect_app on 127.0.0.1: on the `listening` socket, or on that port when it
+    is a number (uvicorn binds it), with basic auth when auth_string is given and `settings` added to
+    its environment. The background server gets a session of its own (it outlives the command that
+    started it); a temporary one stays in the run's process group and, on Linux, is sent SIGTERM by the
+    kernel when the run dies, even by SIGKILL."""
     env = {**os.environ, "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "PREFECT__SERVER_FINAL": "1",
            **(settings or {})}
     env.pop("PREFECT_API_URL", None)
+    env.pop(SERVER_AUTH_VARIABLE, None)
+    if auth_string:
+        env[SERVER_AUTH_VARIABLE] = auth_string
     if temporary:  # what Prefect's ephemeral server sets: no UI, only the services a run needs
         env.update({"PREFECT_UI_ENABLED": "0", "PREFECT__SERVER_EPHEMERAL": "1"})
-    command = [sys.executable, "-m", "uvicorn", "--factory", "flows.prefect_app:create_app", "--host",
-               "127.0.0.1", "--port", str(port), "--log-level", "error", "--lifespan", "on"]
+    if isinstance(listening, socket.socket):
+        where, inherited = ["--fd", str(listening.fileno())], (listening.fileno(),)
+    else:
+        where, inherited = ["--host", "127.0.0.1", "--port", str(listening)], ()
+    command = [sys.executable, "-m", "uvicorn", "--factory", "flows.prefect_app:create_app", *where,
+               "--log-level", "error", "--lifespan", "on"]
     return subprocess.Popen(command, stdout=log, stderr=log, stdin=subprocess.DEVNULL, env=env,
-                            start_new_session=not temporary,
+                            pass_fds=inherited, start_new_session=not temporary,
                             preexec_fn=_die_with_parent if temporary and sys.platform == "linux" else None)
 
 
@@ -84,70 +317,49 @@ def _die_with_parent() -> None:
     ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)
 
 
-def _wait_healthy(process: subprocess.Popen, url: str, log_path: Path, timeout_s: float) -> None:
+def _wait_healthy(process: subprocess.Popen, url: str, log_path: Path, timeout_s: float,
+                  auth_string: str | None = None) -> None:
+    """Until the server answers; ValueError when it exits first or does not answer within timeout_s."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if process.poll() is not None:
             raise ValueError(f"the Prefect server exited at start (see {log_path})")
-        if _healthy(url):
+        if _healthy(url, auth_string=auth_string) and process.poll() is None:
             return
         time.sleep(0.05)
     process.terminate()
     raise ValueError(f"the Prefect server did not answer within {timeout_s:.0f} s (see {log_path})")
 
 
-def start(port: int = DEFAULT_PORT, timeout_s: float = START_TIMEOUT_S) -> str:
-    """Start the background server (or find it running); its API URL."""
-    url = running_server()
-    if url:
-        return url
-    path = state_file()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    log_path = path.with_name("server.log")
-    with open(log_path, "ab") as log:
-        process = _launch(port, temporary=False, log=log)
-    url = f"http://127.0.0.1:{port}/api"
-    _wait_healthy(process, url, log_path, timeout_s)
-    local_database.record_started()
-    path.write_text(json.dumps({"pid": process.pid, "url": url}))
-    return url
-
-
-def stop() -> bool:
-    path = state_file()
-    if not path.is_file():
-        return False
-    state = json.loads(path.read_text())
-    try:
-        os.killpg(state["pid"], signal.SIGTERM)
-    except ProcessLookupError:
-        pass
-    path.unlink(missing_ok=True)
-    return True
-
-
 class TemporaryServer:
     """A Prefect server for one run: launched at once, waited for in `url()`, stopped in `stop()`.
     It skips migrating the database and registering block types when an earlier server of this
-    Prefect version already did both (flows.local_database)."""
+    Prefect version already did both (flows.local_database). It asks for basic auth when
+    PREFECT_SERVER_API_AUTH_STRING is set (`auth`; see client_settings_for)."""
 
     def __init__(self) -> None:
-        home = local_database.prefect_home()
-        home.mkdir(parents=True, exist_ok=True)
+        home = local_database.make_prefect_home()
         self.log_path = home / "bimlabel-run-server.log"
+        self.full_start = not (settings := local_database.start_settings())
+        local_database.prepare_database()
+        self._auth_string = os.environ.get(SERVER_AUTH_VARIABLE) or None
+        self.auth = self._auth_string is not None
         self.port = _free_port()
         self.api_url = f"http://127.0.0.1:{self.port}/api"
-        self.full_start = not (settings := local_database.start_settings())
-        with open(self.log_path, "wb") as log:
-            self.process = _launch(self.port, temporary=True, log=log, settings=settings)
+        # uvicorn binds the port itself: until it listens, `answers()` is refused at once (a socket bound
+        # here and handed over would hold each check until the server answers it)
+        with _open_log(self.log_path, append=False) as log:
+            self.process = _launch(self.port, temporary=True, log=log, auth_string=self._auth_string,
+                                   settings=settings)
 
     def answers(self) -> bool:
         """Whether the server answers its health check now."""
-        return _healthy(self.api_url, timeout_s=0.2)
+        return _healthy(self.api_url, timeout_s=0.2, auth_string=self._auth_string)
 
     def url(self, timeout_s: float = START_TIMEOUT_S) -> str:
         """The API URL once the server answers (ValueError when it does not)."""
-        _wait_healthy(self.process, self.api_url, self.log_path, timeout_s)
+        _wait_healthy(self.process, self.api_url, self.log_path, timeout_s, self._auth_string)
+        local_database.protect_database()
         if self.full_start:
             local_database.record_started()
             self.full_start = False

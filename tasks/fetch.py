@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 from prefect import get_run_logger, task
@@ -11,7 +12,23 @@ from bimlabel_core import fetch
 from bimlabel_core.site import Site, is_url
 
 
-@task(retries=3, retry_delay_seconds=[2, 5, 15], cache_policy=NO_CACHE, task_run_name="list-{url}")
+def _transient_failure(task, task_run, state) -> bool:
+    """Prefect's retry condition: try a listing again only when the server could not be reached; a
+    refused login, a missing folder or a wrong option fails at once (list_images has already retried
+    what it could)."""
+    try:
+        state.result()
+    except fetch.StorageError as exc:
+        return exc.transient
+    except ValueError:
+        return False
+    except Exception:
+        return True
+    return True
+
+
+@task(retries=3, retry_delay_seconds=[2, 5, 15], retry_condition_fn=_transient_failure, cache_policy=NO_CACHE,
+      task_run_name="list-{url}")
 def list_photos(url: str, site: Site) -> list[fetch.RemoteFile]:
     return fetch.list_images(url, fetch.storage_options_for(url, site))
 
@@ -27,8 +44,17 @@ def fetch_photos(files: list[fetch.RemoteFile], url: str, site: Site, dest_dir: 
     return {"failed": [list(f) for f in report.failed], "bytes": report.bytes_fetched}
 
 
+def input_copy_path(location: str, cache_dir: Path, name: str) -> Path:
+    """Where the copy of a remote input lives: ``cache_dir/inputs/<digest of the URL>/<name>``, so two
+    inputs of one name (``a/model.ifc``, ``b/model.ifc``) never share a copy, and the copy keeps the
+    name that the caches keyed by file content also hash."""
+    return cache_dir / "inputs" / hashlib.sha256(location.encode()).hexdigest()[:16] / name
+
+
 def local_input(location: str, site: Site, cache_dir: Path, name: str) -> str:
-    """A local path for an input (model file, reconstruction, table): itself, or fetched into the cache."""
+    """A local path for an input (model file, reconstruction, table): itself, or its copy in the cache,
+    revalidated against the storage on every call (fetched again when the remote one changed)."""
     if not is_url(location):
         return location
-    return str(fetch.fetch_location(location, cache_dir / "inputs" / name, fetch.storage_options_for(location, site)))
+    dest = input_copy_path(location, cache_dir, name)
+    return str(fetch.fetch_location(location, dest, fetch.storage_options_for(location, site)))

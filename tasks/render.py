@@ -17,7 +17,8 @@ def label_batch(job: LabelJob, batches_dir: str, batch_name: str, fetched: dict 
     are reported as failed and not labelled."""
     failed_fetch = dict(map(tuple, (fetched or {}).get("failed", [])))
     if failed_fetch:
-        job = LabelJob(**{**job.__dict__, "image_names": tuple(n for n in job.image_names if n not in failed_fetch)})
+        job = LabelJob(**{**job.__dict__, "image_names": tuple(n for n in job.image_names if n not in failed_fetch),
+                          "photo_versions": tuple(v for v in job.photo_versions if v[0] not in failed_fetch)})
     folder = job.batch_folder(batches_dir)
     cached = is_labelled_batch(folder)
     if cached:

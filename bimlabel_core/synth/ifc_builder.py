@@ -11,6 +11,8 @@ from typing import Literal
 
 import numpy as np
 
+from bimlabel_core.atomic_files import write_file_atomically
+
 
 @dataclass
 class ModelBuilder:
@@ -81,12 +83,7 @@ class ModelBuilder:
                              representation=representation)
 
     def write(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        self.file.write(str(tmp))
-        tmp.replace(path)
-        return path
+        return write_file_atomically(path, lambda tmp: self.file.write(str(tmp)))
 
 
 def frame_building(builder: ModelBuilder, bays: tuple[int, int] = (3, 2), bay_m: float = 5.0,

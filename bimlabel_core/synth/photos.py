@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from bimlabel_core.atomic_files import write_bytes_atomically
 from bimlabel_core.camera_models import Camera, pixel_grid_rays
 from bimlabel_core.render.base import Scene, pose_matrix
 from bimlabel_core.render.numba_zbuffer import NumbaRenderer
@@ -101,7 +102,4 @@ class PhotoRenderer:
                                 [cv2.IMWRITE_JPEG_QUALITY, self.settings.jpeg_quality])
         if not ok:
             raise ValueError(f"{path}: JPEG encoding failed")
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_bytes(data.tobytes())
-        tmp.replace(path)
-        return path
+        return write_bytes_atomically(path, data.tobytes())

@@ -174,3 +174,52 @@ def test_write_coco_rejects_dangling_references_repeated_ids_nan_and_ignore(tmp_
         with pytest.raises(ValueError):
             coco.write_coco(tmp_path / "bad.json", bad_images, bad_anns, categories)
     assert not list(tmp_path.iterdir())
+
+
+def _stream(path, images, anns, categories, info=None):
+    with coco.CocoFileWriter(path, categories, info) as writer:
+        for image in sorted(images, key=lambda r: r["id"]):
+            writer.add_image(image)
+            for ann in sorted((a for a in anns if a["image_id"] == image["id"]), key=lambda a: a["id"]):
+                writer.add_annotation(ann)
+    return path
+
+
+def _in_image_order():
+    """_document_parts with annotation ids in image-id order, as the dataset writer numbers them."""
+    images, anns, categories = _document_parts()
+    anns = sorted(anns, key=lambda a: (a["image_id"], a["id"]))
+    return images, [dict(a, id=k) for k, a in enumerate(anns, start=1)], categories
+
+
+@pytest.mark.parametrize("info", [None, {"description": "bimlabel dataset of site é", "site": "é"}])
+def test_the_streamed_file_is_byte_identical_to_write_coco(tmp_path, info):
+    images, anns, categories = _in_image_order()
+    streamed = _stream(tmp_path / "streamed.json", images, anns, categories[::-1], info)
+    whole = coco.write_coco(tmp_path / "whole.json", images, anns, categories, info)
+    assert streamed.read_bytes() == whole.read_bytes()
+    empty = _stream(tmp_path / "empty.json", [], [], categories, info)
+    assert empty.read_bytes() == coco.write_coco(tmp_path / "empty2.json", [], [], categories, info).read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty.json", "empty2.json", "streamed.json", "whole.json"]
+
+
+def test_the_streamed_file_rejects_records_out_of_order_dangling_unknown_nan_and_ignore(tmp_path):
+    images, anns, categories = _in_image_order()
+    one, two = sorted(images, key=lambda r: r["id"])
+    of_one = [a for a in anns if a["image_id"] == 1]
+    bad_cases = [
+        ([two, one], [], "image 1 comes after image 2"),
+        ([one, two], [of_one[0]], "names image 1, not the image added last"),
+        ([one], [of_one[1], of_one[0]], "annotation 1 comes after annotation 2"),
+        ([one], [dict(of_one[0], category_id=99)], "category 99 is not known"),
+        ([one], [dict(of_one[0], ignore=1)], "'ignore' key"),
+        ([one], [dict(of_one[0], visib_fract=float("nan"))], "Out of range float"),
+    ]
+    for bad_images, bad_anns, message in bad_cases:
+        with pytest.raises(ValueError, match=message):
+            with coco.CocoFileWriter(tmp_path / "bad.json", categories) as writer:
+                for image in bad_images:
+                    writer.add_image(image)
+                for ann in bad_anns:
+                    writer.add_annotation(ann)
+    assert not list(tmp_path.iterdir())  # nothing written, no temporary left

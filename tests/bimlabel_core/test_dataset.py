@@ -2,6 +2,7 @@
 dataset written end to end and read back by pycocotools (COCOeval), Detectron2's rules and FiftyOne."""
 
 import errno
+import json
 import os
 import uuid
 from pathlib import Path
@@ -194,6 +195,34 @@ def test_splits_are_seeded_and_independent_of_input_order():
     assert counts == [40, 5, 5]
 
 
+def _splits_by_hex_digest(keys, groups, ratios, seed, split_by):
+    """The split as first written: units sorted by (sha256 hex digest of seed and unit, unit)."""
+    import hashlib
+
+    unit_of = {k: k if split_by == "image" else g for k, g in zip(keys, groups, strict=True)}
+    units = sorted(set(unit_of.values()),
+                   key=lambda u: (hashlib.sha256(f"{seed}\0{u}".encode()).hexdigest(), u))
+    counts = dataset.split_counts(len(units), ratios)
+    in_order = [split for split, count in zip(dataset.SPLITS, counts, strict=True) for _ in range(count)]
+    split_of_unit = dict(zip(units, in_order, strict=True))
+    return {k: split_of_unit[unit_of[k]] for k in sorted(keys)}
+
+
+@pytest.mark.parametrize("split_by", ["image", "observation"])
+def test_split_indices_give_the_splits_of_the_first_implementation_one_byte_an_image(split_by):
+    rng = np.random.default_rng(4)
+    keys = [f"2015-0{rng.integers(1, 4)}-1{rng.integers(0, 9)}/IMG_{i:05d}.jpg" for i in rng.permutation(3000)]
+    groups = [k.split("/")[0] for k in keys]
+    for seed, ratios in ((0, (0.8, 0.1, 0.1)), (9, (0.5, 0.0, 0.5)), (2, (1.0, 0.0, 0.0))):
+        expected = _splits_by_hex_digest(keys, groups, ratios, seed, split_by)
+        indices = dataset.split_indices(keys, groups, ratios, seed, split_by)
+        assert indices.dtype == np.uint8 and indices.shape == (3000,)
+        assert [dataset.SPLITS[i] for i in indices] == [expected[k] for k in keys]
+        assert dataset.assign_splits(keys, groups, ratios, seed, split_by) == expected
+    with pytest.raises(ValueError, match="image keys must be unique"):
+        dataset.split_indices([*keys, keys[7]], [*groups, groups[7]], split_by=split_by)
+
+
 def test_an_observation_split_keeps_each_group_together():
     keys = [f"k{i}" for i in range(30)]
     groups = [f"2015-06-{i % 6 + 10}" for i in range(30)]
@@ -228,31 +257,91 @@ def test_bad_split_arguments_are_rejected():
         dataset.assign_splits(["a"], split_by="date")
 
 
-def test_place_image_hard_links_on_one_file_system_and_is_idempotent(tmp_path):
+def test_place_image_link_mode_hard_links_on_one_file_system_and_is_idempotent(tmp_path):
     src = tmp_path / "photo.jpg"
     src.write_bytes(b"jpeg")
-    dst = dataset.place_image(src, tmp_path / "train" / "photo.jpg")
+    dst = dataset.place_image(src, tmp_path / "train" / "photo.jpg", "link")
     assert os.path.samefile(src, dst)
-    assert dataset.place_image(src, dst) == dst
+    assert dataset.place_image(src, dst, "link") == dst
     assert sorted(p.name for p in dst.parent.iterdir()) == ["photo.jpg"]
 
 
-def test_place_image_copies_across_file_systems(tmp_path, monkeypatch):
+def test_place_image_link_mode_copies_across_file_systems(tmp_path, monkeypatch):
     def no_link(*_):
         raise OSError(errno.EXDEV, "cross-device link")
 
     monkeypatch.setattr(os, "link", no_link)
     src = tmp_path / "photo.jpg"
     src.write_bytes(b"jpeg")
-    dst = dataset.place_image(src, tmp_path / "val" / "photo.jpg")
+    dst = dataset.place_image(src, tmp_path / "val" / "photo.jpg", "link")
     assert not os.path.samefile(src, dst) and dst.read_bytes() == b"jpeg"
     stat = dst.stat()
-    dataset.place_image(src, dst)
+    dataset.place_image(src, dst, "link")
     assert dst.stat().st_ino == stat.st_ino  # unchanged copy kept
     src.write_bytes(b"new jpeg")
-    assert dataset.place_image(src, dst).read_bytes() == b"new jpeg"
+    assert dataset.place_image(src, dst, "link").read_bytes() == b"new jpeg"
     with pytest.raises(ValueError, match="no such"):
-        dataset.place_image(tmp_path / "missing.jpg", dst)
+        dataset.place_image(tmp_path / "missing.jpg", dst, "link")
+
+
+def test_place_image_copy_mode_makes_a_file_of_its_own_even_over_a_hard_link(tmp_path):
+    src = tmp_path / "photo.jpg"
+    src.write_bytes(b"jpeg")
+    dst = tmp_path / "train" / "photo.jpg"
+    dst.parent.mkdir()
+    os.link(src, dst)  # what the writer used to make of a user's photo
+    assert dataset.place_image(src, dst) == dst  # "copy" is the default
+    assert dst.stat().st_ino != src.stat().st_ino and dst.read_bytes() == b"jpeg"
+    assert dst.stat().st_mtime_ns == src.stat().st_mtime_ns and dataset.is_copy_of(dst, src)
+    inode = dst.stat().st_ino
+    dataset.place_image(src, dst)
+    assert dst.stat().st_ino == inode  # an unchanged copy is kept
+    with open(dst, "r+b") as fh:
+        fh.write(b"JP")
+    assert src.read_bytes() == b"jpeg"
+    assert sorted(p.name for p in dst.parent.iterdir()) == ["photo.jpg"]
+    with pytest.raises(ValueError, match="place mode must be"):
+        dataset.place_image(src, dst, "hardlink")
+
+
+def test_place_image_symlink_mode_links_the_absolute_path_and_is_idempotent(tmp_path, monkeypatch):
+    (tmp_path / "photos").mkdir()
+    (tmp_path / "photos" / "a.jpg").write_bytes(b"jpeg")
+    monkeypatch.chdir(tmp_path)
+    dst = dataset.place_image(Path("photos") / "a.jpg", tmp_path / "train" / "a.jpg", "symlink")
+    assert dst.is_symlink() and os.readlink(dst) == str(tmp_path / "photos" / "a.jpg")
+    inode = dst.lstat().st_ino
+    dataset.place_image(tmp_path / "photos" / "a.jpg", dst, "symlink")
+    assert dst.lstat().st_ino == inode
+    dst.unlink()
+    dst.write_bytes(b"a copy")  # another mode's file is replaced by the link
+    dataset.place_image(tmp_path / "photos" / "a.jpg", dst, "symlink")
+    assert dst.is_symlink() and dst.read_bytes() == b"jpeg"
+
+
+def test_copy_file_asks_for_a_copy_on_write_clone_and_copies_where_there_is_none(tmp_path, monkeypatch):
+    import fcntl
+    import shutil
+
+    src = tmp_path / "photo.jpg"
+    src.write_bytes(b"jpeg bytes")
+    calls = []
+
+    def unsupported(fd, request, arg):
+        calls.append(request)
+        raise OSError(errno.EOPNOTSUPP, "Operation not supported")
+
+    monkeypatch.setattr(fcntl, "ioctl", unsupported)
+    copy = dataset.copy_file(src, tmp_path / "copy.jpg")
+    assert calls == [dataset.FICLONE] and copy.read_bytes() == b"jpeg bytes"
+
+    def clone(fd, request, src_fd):  # a file system that clones: the bytes come from the ioctl alone
+        os.write(fd, os.pread(src_fd, 100, 0))
+
+    monkeypatch.setattr(fcntl, "ioctl", clone)
+    monkeypatch.setattr(shutil, "copyfile", lambda *_: pytest.fail("copied although cloned"))
+    cloned = dataset.copy_file(src, tmp_path / "clone.jpg")
+    assert cloned.read_bytes() == b"jpeg bytes" and cloned.stat().st_mtime_ns == src.stat().st_mtime_ns
 
 
 def test_semantic_png_holds_category_ids_and_0_for_background(tmp_path):
@@ -327,3 +416,58 @@ def test_the_summary_counts_images_and_labels_per_split_and_category(written):
     assert "roof" in summary["empty_categories"] and "wall" not in summary["empty_categories"]
     text = dataset.summary_markdown(summary)
     assert text.startswith("| split |") and "| 2 | wall |" in text
+
+
+def summary_in_memory(coco_by_split):
+    """dataset_summary as it was before SummaryCounter (every annotation in memory): the reference."""
+    splits = [s for s in dataset.SPLITS if s in coco_by_split] + sorted(set(coco_by_split) - set(dataset.SPLITS))
+    names = {}
+    for split in splits:
+        for cat in coco_by_split[split].get("categories", []):
+            names.setdefault(cat["id"], cat["name"])
+    out = {"splits": {}, "categories": {}}
+    for split in splits:
+        coco_dict = coco_by_split[split]
+        anns = coco_dict.get("annotations", [])
+        area = np.array([a["area"] for a in anns], float)
+        visib = np.array([a.get("visib_fract", 1.0) for a in anns], float)
+        out["splits"][split] = {
+            "images": len(coco_dict.get("images", [])),
+            "images_with_labels": len({a["image_id"] for a in anns}),
+            "labels": len(anns),
+            "area_ranges": {name: int(((area >= lo) & (area < hi)).sum())
+                            for name, (lo, hi) in dataset.AREA_RANGES.items()},
+            "side_px_histogram": np.histogram(np.sqrt(area), [*dataset.SIDE_EDGES_PX, np.inf])[0].tolist(),
+            "visib_fract_histogram": np.histogram(visib, np.linspace(0, 1, 11))[0].tolist(),
+        }
+        for cat_id, name in sorted(names.items()):
+            of_cat = [a for a in anns if a["category_id"] == cat_id]
+            entry = out["categories"].setdefault(name, {"id": cat_id, "labels": {}, "images": {}})
+            entry["labels"][split] = len(of_cat)
+            entry["images"][split] = len({a["image_id"] for a in of_cat})
+    out["side_px_edges"] = list(dataset.SIDE_EDGES_PX)
+    out["empty_categories"] = [n for n, e in out["categories"].items() if sum(e["labels"].values()) == 0]
+    return out
+
+
+@pytest.mark.parametrize("flush_at", [1, 3, 1 << 16])
+def test_the_summary_counted_image_by_image_equals_the_summary_of_everything_in_memory(written, monkeypatch,
+                                                                                     flush_at):
+    monkeypatch.setattr(dataset.SummaryCounter, "FLUSH_AT", flush_at)
+    documents = {split: coco.read_coco(path) for split, path in written.items()}
+    rng = np.random.default_rng(1)
+    for document in documents.values():  # areas and fractions at the bins' edges and in every range
+        for ann in document["annotations"]:
+            ann["area"] = int(rng.choice([0, 1, 63, 64, 1023, 1024, 9216, 5_000_000]))
+            ann["visib_fract"] = float(rng.choice([0.0, 0.1, 0.3, 0.7, 0.9, 1.0, rng.random()]))
+    reference = summary_in_memory(documents)
+    assert dataset.dataset_summary(documents) == reference
+    counter = dataset.SummaryCounter({c["id"]: c["name"] for c in coco.category_records(DEFAULT_CATEGORIES)})
+    for split, document in documents.items():
+        for image in document["images"]:
+            counter.add_images(split)
+            counter.add_labels(split, [a for a in document["annotations"] if a["image_id"] == image["id"]])
+    assert counter.summary() == reference
+    assert json.dumps(counter.summary()) == json.dumps(reference)  # key order too
+    with pytest.raises(ValueError, match="split 'dev' is not one of"):
+        counter.add_images("dev")

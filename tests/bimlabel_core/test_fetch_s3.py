@@ -1,5 +1,6 @@
 """Photos on S3 through fsspec (s3fs), against moto's S3 server on 127.0.0.1 (a real HTTP S3 endpoint)."""
 
+import json
 import socket
 
 import pytest
@@ -69,3 +70,26 @@ def test_a_missing_bucket_or_folder_and_an_unreachable_endpoint_are_one_line_err
     message = str(caught.value)
     assert message.startswith("s3://photos-bucket/2026-06-15: ") and "\n" not in message
     assert "testing-secret" not in message
+
+
+def test_an_s3_object_and_prefix_are_revalidated_by_etag(s3_server, bucket, tmp_path):
+    import s3fs
+
+    from bimlabel_core.fetch import fetch_location, fingerprint_path
+
+    fs = s3fs.S3FileSystem(skip_instance_cache=True, **s3_server)
+    fs.pipe("photos-bucket/inputs/as_built.csv", b"GlobalId,status\nA,built\n")
+    url, dest = "s3://photos-bucket/inputs/as_built.csv", tmp_path / "as_built.csv"
+    fetch_location(url, dest, s3_server, **FAST)
+    assert "ETag" in json.loads(fingerprint_path(dest).read_text())["entries"][0]["version"]
+    before = dest.stat()
+    fetch_location(url, dest, s3_server, **FAST)
+    assert (dest.stat().st_ino, dest.stat().st_mtime_ns) == (before.st_ino, before.st_mtime_ns)
+    fs.pipe("photos-bucket/inputs/as_built.csv", b"GlobalId,status\nA,bui1t\n")  # the same size
+    fetch_location(url, dest, s3_server, **FAST)
+    assert dest.read_bytes() == b"GlobalId,status\nA,bui1t\n"
+
+    folder = tmp_path / "photos"
+    fetch_location("s3://photos-bucket/2026-06-15", folder, s3_server, **FAST)
+    assert {p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*") if p.is_file()} == {
+        **{name.split("/", 1)[1]: data for name, data in bucket.items()}, "notes.txt": b"not a photo"}

@@ -157,3 +157,68 @@ def test_cache_hit_is_fast_and_equal(shared_data, tmp_path):
     np.testing.assert_array_equal(first.faces, second.faces)
     np.testing.assert_array_equal(first.face_element, second.face_element)
     assert first.elements.equals(second.elements)
+
+
+def write_ifc_text(path: Path, data: str) -> Path:
+    header = ("ISO-10303-21;\nHEADER;\nFILE_DESCRIPTION(('ViewDefinition [CoordinationView]'),'2;1');\n"
+              "FILE_NAME('x.ifc','2020-01-01T00:00:00',(''),(''),'','','');\nFILE_SCHEMA(('IFC4'));\nENDSEC;\n")
+    path.write_text(f"{header}DATA;\n{data}\nENDSEC;\nEND-ISO-10303-21;\n")
+    return path
+
+
+@pytest.mark.parametrize("data", ["#1=IFCWALL(garbage((((;", "#1=IFCWALL('0bL2FK4Gv6XBe5$G3Z2Gyz',$,$;",
+                                  "#1=IFCNOSUCHTHING('x');"])
+def test_a_syntax_error_anywhere_is_refused_naming_the_file(tmp_path, data):
+    path = write_ifc_text(tmp_path / "broken.ifc", data)
+    with pytest.raises(ValueError, match=rf"^{tmp_path}/broken.ifc: cannot parse IFC: "):
+        open_ifc(path)
+
+
+def test_a_broken_ifc_inside_an_ifczip_is_refused_naming_the_archive(tmp_path):
+    import zipfile
+
+    text = write_ifc_text(tmp_path / "m.ifc", "#1=IFCWALL(garbage((((;")
+    archive = tmp_path / "m.ifczip"
+    with zipfile.ZipFile(archive, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.write(text, "m.ifc")
+    with pytest.raises(ValueError, match=rf"^{archive}: cannot parse IFC: "):
+        open_ifc(archive)
+
+
+def make_bomb(path: Path, mib: int) -> Path:
+    import zipfile
+
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf, zf.open("bomb.ifc", "w") as fh:
+        fh.write(b"ISO-10303-21;\n")
+        for _ in range(mib):
+            fh.write(b" " * (1 << 20))
+        fh.write(b"END-ISO-10303-21;\n")
+    return path
+
+
+def test_an_ifczip_bomb_is_refused_before_it_is_expanded(tmp_path):
+    import resource
+
+    bomb = make_bomb(tmp_path / "bomb.ifczip", 400)
+    assert bomb.stat().st_size < 1 << 20
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(ValueError, match=rf"^{bomb}: bomb.ifc expands to .* beyond the limit"):
+        open_ifc(bomb)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100 * 1024  # KiB: nothing held whole
+
+
+def test_the_size_and_the_ratio_limits_each_refuse(tmp_path):
+    from bimlabel_core.ifc_model import ZipLimits
+
+    bomb = make_bomb(tmp_path / "bomb.ifczip", 8)
+    with pytest.raises(ValueError, match="beyond the limit of 4 MiB"):
+        open_ifc(bomb, ZipLimits(max_bytes=4 * 2**20, max_ratio=1e9))
+    with pytest.raises(ValueError, match="or 200x its compressed size"):
+        open_ifc(bomb, ZipLimits(max_bytes=2**40, max_ratio=200))
+    with pytest.raises(ValueError, match="cannot parse IFC"):  # within both limits: it is expanded and parsed
+        open_ifc(bomb, ZipLimits(max_bytes=2**40, max_ratio=1e9))
+
+
+def test_real_ifczip_files_are_within_the_default_limits(schependomlaan_files):
+    for path in schependomlaan_files[:3]:
+        assert open_ifc(path).schema == "IFC2X3"

@@ -1,13 +1,22 @@
 """Tests of bimlabel_core.site: a full site file parses; each kind of mistake names the file and key."""
 
 import datetime as dt
+import re
 import textwrap
 from pathlib import Path
 
 import pytest
 
 from bimlabel_core.registration import registration_from_spec
-from bimlabel_core.site import LabelSettings, RegistrationSpec, is_url, protocol_of, read_site
+from bimlabel_core.site import (
+    DatasetConfig,
+    LabelSettings,
+    ModelConfig,
+    RegistrationSpec,
+    is_url,
+    protocol_of,
+    read_site,
+)
 
 FULL_SITE = """\
 name = "schependomlaan"
@@ -206,3 +215,109 @@ def test_a_missing_site_file_is_a_value_error(tmp_path):
 def test_locations_tell_urls_from_local_paths():
     assert is_url("smb://nas/photos") and is_url("file:///tmp/x") and not is_url("photos/2015")
     assert protocol_of("SMB://nas/photos") == "smb" and protocol_of("/data/photos") == "file"
+
+
+# --- storage secrets at any depth ------------------------------------------------------------------
+
+
+def _storage_site(tmp_path: Path, table: str) -> Path:
+    return _write(tmp_path, _site(tail=textwrap.dedent(table)))
+
+
+SECRETS_AT_DEPTH = {
+    "session_token": ('[storage.s3]\nsession_token = "hunter2"\n', "storage.s3.session_token", "session_token"),
+    "nested secret key": ('[storage.s3]\nclient_kwargs = {aws_secret_access_key = "hunter2"}\n',
+                          "storage.s3.client_kwargs.aws_secret_access_key", "aws_secret_access_key"),
+    "two tables deep": ('[storage.s3.config_kwargs.proxies_config]\nproxy_client_key = "hunter2"\n',
+                        "storage.s3.config_kwargs.proxies_config.proxy_client_key", "proxy_client_key"),
+    "key_filename": ('[storage.sftp]\nkey_filename = "/home/me/.ssh/id_hunter2"\n', "storage.sftp.key_filename",
+                     "key_filename"),
+    "upper case": ('[storage.smb]\nPassWord = "hunter2"\n', "storage.smb.PassWord", "PassWord"),
+    "inside a secret table": ('[storage.s3]\ntoken = {value = "hunter2"}\n', "storage.s3.token.value", "value"),
+    "a list": ('[storage.sftp]\npassphrase = ["hunter2"]\n', "storage.sftp.passphrase", "passphrase"),
+}
+
+
+@pytest.mark.parametrize("table, key, name", SECRETS_AT_DEPTH.values(), ids=SECRETS_AT_DEPTH.keys())
+def test_a_secret_option_at_any_depth_is_refused_naming_its_dotted_key(tmp_path, table, key, name):
+    path = _storage_site(tmp_path, table)
+    with pytest.raises(ValueError) as caught:
+        read_site(path)
+    message = str(caught.value)
+    assert message.startswith(f"{path}: {key}: secrets are not read from the site file; write {name}_env = ")
+    assert "set that environment variable" in message and "hunter2" not in message
+
+
+def test_env_names_at_any_depth_are_kept_by_dotted_path_and_true_false_is_no_secret(tmp_path):
+    path = _storage_site(tmp_path, """\
+        [storage.s3]
+        endpoint_url = "http://minio:9000"
+        key_env = "AWS_KEY"
+        client_kwargs = {region_name = "eu-west-1", aws_secret_access_key_env = "AWS_SECRET"}
+
+        [storage.sftp]
+        look_for_keys = false
+        password_env = "SFTP_PASSWORD"
+        """)
+    site = read_site(path)
+    s3 = site.storage["s3"]
+    assert dict(s3.secret_env) == {"key": "AWS_KEY", "client_kwargs.aws_secret_access_key": "AWS_SECRET"}
+    assert s3.options["endpoint_url"] == "http://minio:9000"
+    assert dict(s3.options["client_kwargs"]) == {"region_name": "eu-west-1"}
+    assert dict(site.storage["sftp"].options) == {"look_for_keys": False}
+    assert dict(site.storage["sftp"].secret_env) == {"password": "SFTP_PASSWORD"}
+    with pytest.raises(TypeError):
+        s3.options["client_kwargs"]["region_name"] = "elsewhere"  # frozen at every depth
+
+
+BAD_STORAGE = {
+    "direct and env at depth": ('[storage.s3]\nclient_kwargs = {region_name = "x", region_name_env = "R"}\n',
+                                r"storage\.s3\.client_kwargs\.region_name: given both directly and as "
+                                r"region_name_env"),
+    "bad variable at depth": ('[storage.s3]\nclient_kwargs = {aws_secret_access_key_env = "not a name"}\n',
+                              r"storage\.s3\.client_kwargs\.aws_secret_access_key_env: expected an "
+                              r"environment variable name"),
+    "dotted option name": ('[storage.smb]\n"a.b" = 1\n', r"storage\.smb\.a\.b: an option name must not"),
+}
+
+
+@pytest.mark.parametrize("table, message", BAD_STORAGE.values(), ids=BAD_STORAGE.keys())
+def test_bad_storage_tables_are_refused_naming_the_key(tmp_path, table, message):
+    path = _storage_site(tmp_path, table)
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: {message}"):
+        read_site(path)
+
+
+# --- [dataset] and [model] ---------------------------------------------------------------------------
+
+
+def test_dataset_and_model_settings_default_and_parse(tmp_path):
+    site = read_site(_write(tmp_path, MINIMAL_SITE))
+    assert site.dataset == DatasetConfig(photos="copy")
+    assert site.model == ModelConfig(ifczip_max_bytes=4096 * 2**20, ifczip_max_ratio=200.0)
+    site = read_site(_write(tmp_path, _site(tail='[dataset]\nphotos = "symlink"\n\n'
+                                                 '[model]\nifczip_max_mb = 12\nifczip_max_ratio = 50\n')))
+    assert site.dataset.photos == "symlink"
+    assert site.model.ifczip_max_bytes == 12 * 2**20 and site.model.ifczip_max_ratio == 50.0
+    assert isinstance(site.model.ifczip_max_ratio, float)
+
+
+BAD_SETTINGS = {
+    "hard links": ('[dataset]\nphotos = "hardlink"\n', r"dataset\.photos: 'hardlink' is not one of copy, symlink"),
+    "unknown dataset key": ('[dataset]\nyolo = true\n', r"dataset\.yolo: unknown key"),
+    "zero MiB": ("[model]\nifczip_max_mb = 0\n", r"model\.ifczip_max_mb: expected an integer >= 1, got 0"),
+    "MiB as text": ('[model]\nifczip_max_mb = "4 GB"\n', r"model\.ifczip_max_mb: expected an integer >= 1"),
+    "fractional ratio": ("[model]\nifczip_max_ratio = 0.5\n", r"model\.ifczip_max_ratio: expected an integer"),
+    "boolean ratio": ("[model]\nifczip_max_ratio = true\n", r"model\.ifczip_max_ratio: expected an integer"),
+    "misspelt model key": ("[model]\nifczip_max_mib = 3\n",
+                           r"model\.ifczip_max_mib: unknown key \(did you mean 'ifczip_max_mb'\?"),
+    "model not a table": ('model = "big"\n', r"model: expected a table"),
+}
+
+
+@pytest.mark.parametrize("tail, message", BAD_SETTINGS.values(), ids=BAD_SETTINGS.keys())
+def test_bad_dataset_and_model_settings_name_the_key(tmp_path, tail, message):
+    text = _site(tail=tail) if not tail.startswith("model =") else tail + _site()
+    path = _write(tmp_path, text)
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: {message}"):
+        read_site(path)

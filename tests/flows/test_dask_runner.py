@@ -6,7 +6,7 @@ import pytest
 
 from flows.cli import build_parser
 from flows.task_runners import check_dask_scheduler, check_runner_options, check_workers_reach_api, is_this_machine
-from tests.flows.test_label_site import bimlabel, tree_digest, truth_site  # noqa: F401 (truth_site: a fixture)
+from tests.flows.test_label_site import bimlabel, tree_digest
 
 BATCH = "3"
 """Photos per batch: 16 photos give 6 batches, so both workers get some."""
@@ -20,7 +20,7 @@ def completed_batch_runs(prefect_home) -> int:
 
 
 @pytest.fixture(scope="module")
-def thread_run(truth_site, tmp_path_factory):  # noqa: F811
+def thread_run(truth_site, tmp_path_factory):
     out = tmp_path_factory.mktemp("threads")
     result = bimlabel("label", truth_site, "--out", out, "--quiet", "--batch-size", BATCH)
     assert result.returncode == 0, result.stderr
@@ -37,7 +37,7 @@ def dask_cluster():
         yield cluster.scheduler_address, client
 
 
-def test_a_temporary_local_cluster_gives_the_thread_runs_dataset(thread_run, truth_site, private_prefect_home,  # noqa: F811
+def test_a_temporary_local_cluster_gives_the_thread_runs_dataset(thread_run, truth_site, private_prefect_home,
                                                                  tmp_path):
     before = completed_batch_runs(private_prefect_home)
     out = tmp_path / "out"
@@ -50,7 +50,7 @@ def test_a_temporary_local_cluster_gives_the_thread_runs_dataset(thread_run, tru
     assert "Traceback" not in result.stderr
 
 
-def test_an_existing_cluster_at_an_address_gives_the_same_dataset(thread_run, truth_site, dask_cluster,  # noqa: F811
+def test_an_existing_cluster_at_an_address_gives_the_same_dataset(thread_run, truth_site, dask_cluster,
                                                                  tmp_path):
     address, client = dask_cluster
     out = tmp_path / "out"
@@ -63,7 +63,7 @@ def test_an_existing_cluster_at_an_address_gives_the_same_dataset(thread_run, tr
     assert all(n <= 4 for n in renderers.values())  # one scene per observation and tie order, not per batch
 
 
-def test_an_unreachable_dask_address_is_one_line_naming_it_and_exit_2(truth_site, tmp_path):  # noqa: F811
+def test_an_unreachable_dask_address_is_one_line_naming_it_and_exit_2(truth_site, tmp_path):
     address = "tcp://127.0.0.1:9"
     result = bimlabel("label", truth_site, "--out", tmp_path / "out", "--runner", "dask", "--dask-address", address)
     assert result.returncode == 2, result.stderr

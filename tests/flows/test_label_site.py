@@ -10,22 +10,14 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
 from pycocotools.coco import COCO
 
-from bimlabel_core.synth.demo_site import DemoSettings, make_demo_site
+from bimlabel_core.synth.demo_site import DemoSettings
 
 SMALL = DemoSettings(photos_per_ring=4, width=640, height=480,
                      camera_params=(500.0, 500.0, 320.0, 240.0, -0.08, 0.015, 0.0005, -0.0003))
 CONTRACT_ANNOTATION_FIELDS = {"id", "image_id", "category_id", "segmentation", "area", "bbox", "iscrowd",
                               "ifc_guid", "ifc_class", "visib_fract", "px_count_visib", "px_count_all"}
-
-
-@pytest.fixture(scope="session")
-def truth_site(tmp_path_factory) -> Path:
-    """The demo site with its true poses (no SfM): 2 dates x 8 photos of 640 x 480."""
-    folder = tmp_path_factory.mktemp("site")
-    return make_demo_site(folder, SMALL, run_sfm=False)["truth"]
 
 
 def bimlabel(*args, env=None, timeout=600) -> subprocess.CompletedProcess:
@@ -36,14 +28,6 @@ def bimlabel(*args, env=None, timeout=600) -> subprocess.CompletedProcess:
 def tree_digest(folder: Path) -> dict[str, str]:
     return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(folder.rglob("*")) if p.is_file()}
-
-
-@pytest.fixture(scope="session")
-def clean_run(truth_site, tmp_path_factory):
-    out = tmp_path_factory.mktemp("out")
-    start = time.perf_counter()
-    result = bimlabel("label", truth_site, "--out", out, "--quiet")
-    return out, result, time.perf_counter() - start
 
 
 def test_label_writes_coco_splits_every_framework_loads(clean_run):

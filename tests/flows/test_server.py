@@ -1,22 +1,67 @@
 """`bimlabel server start|stop|status`: a background Prefect server that later runs find and use."""
 
+import base64
+import json
 import os
+import secrets
 import signal
+import socket
+import stat
 import subprocess
 import sys
 import time
+import urllib.error
+import urllib.request
+from types import SimpleNamespace
 
 import pytest
 
-from flows import server
+from flows import cli, server
+
+LOOPBACK = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+
+
+def _mode(path) -> int:
+    return stat.S_IMODE(os.stat(path).st_mode)
+
+
+def _get(url: str, auth_string: str | None = None) -> int:
+    """The HTTP status of a GET, with basic auth when auth_string is given."""
+    headers = {"Authorization": "Basic " + base64.b64encode(auth_string.encode()).decode()} if auth_string else {}
+    try:
+        with LOOPBACK.open(urllib.request.Request(url, headers=headers), timeout=30) as answer:
+            return answer.status
+    except urllib.error.HTTPError as error:
+        return error.code
+
+
+@pytest.fixture(scope="module")
+def auth_server(tmp_path_factory):
+    """A background server started through the command line with --auth, in a Prefect home that
+    bimlabel creates (two folders deep); stopped through the command line at the end."""
+    home = tmp_path_factory.mktemp("auth") / "prefect" / "home"
+    secret = f"nightly:{secrets.token_hex(8)}"
+    port = server._free_port()
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("PREFECT_HOME", str(home))
+        patch.setenv("PREFECT_SERVER_API_AUTH_STRING", secret)
+        patch.delenv("PREFECT_API_AUTH_STRING", raising=False)
+        assert cli.main(["server", "start", "--auth", "--port", str(port)]) == cli.EXIT_OK
+        state = json.loads(server.state_file().read_text())
+    yield SimpleNamespace(home=home, port=port, secret=secret, url=state["url"], pid=state["pid"])
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("PREFECT_HOME", str(home))
+        assert server.stop() == "stopped"
+    assert _gone(state["pid"])
 
 
 def test_a_started_server_is_found_used_and_stopped(tmp_path, monkeypatch):
     monkeypatch.setenv("PREFECT_HOME", str(tmp_path))
     assert server.running_server() is None
-    url = server.start(port=14301)
+    port = server._free_port()
+    url = server.start(port=port)
     try:
-        assert url == "http://127.0.0.1:14301/api"
+        assert url == f"http://127.0.0.1:{port}/api"
         assert server.running_server() == url
         status = subprocess.run([sys.executable, "-m", "flows.cli", "server", "status"], capture_output=True,
                                 text=True, timeout=60)
@@ -38,8 +83,11 @@ def test_a_started_server_is_found_used_and_stopped(tmp_path, monkeypatch):
         monkeypatch.delenv("PREFECT_API_URL")
         monkeypatch.delenv("PREFECT_API_SSL_CERT_FILE")
     finally:
-        assert server.stop()
+        pid = json.loads(server.state_file().read_text())["pid"]
+        assert server.stop() == "stopped"
     assert not server.state_file().exists()
+    assert _gone(pid)  # stop waits for the server's exit: the port is free for the next start at once
+    server._listening_socket(port).close()
 
 
 def _children(pid: int) -> list[int]:
@@ -87,6 +135,12 @@ def test_a_runs_temporary_server_ends_with_the_run(tmp_path, ending):
         assert _gone(child) and not server._healthy(url)
     finally:
         run.kill()
+    home = tmp_path / "home"
+    assert _mode(home) == 0o700  # created by bimlabel for the run's server: the user's alone
+    databases = [home / name for name in ("prefect.db", "prefect.db-wal", "prefect.db-shm")]
+    assert databases[0].is_file()
+    assert {path.name: _mode(path) for path in databases if path.exists()} == {
+        path.name: 0o600 for path in databases if path.exists()}
 
 
 def test_a_users_own_api_keeps_its_tls_settings(monkeypatch):
@@ -128,3 +182,127 @@ def test_the_wait_for_a_starting_server_loads_what_the_first_tasks_need():
     halfway = _Server(down=2)
     _use_the_wait(halfway)
     assert halfway.checks == 3
+
+
+def test_a_server_started_with_auth_asks_every_api_request_for_it(auth_server):
+    assert _get(f"{auth_server.url}/admin/version") == 401
+    assert _get(f"{auth_server.url}/admin/version", "nightly:wrong") == 401
+    assert _get(f"{auth_server.url}/admin/version", auth_server.secret) == 200
+    assert _get(f"{auth_server.url}/health") == 200  # Prefect lets health checks through without it
+    assert server._healthy(auth_server.url, auth_string=auth_server.secret)
+
+
+def test_the_state_file_home_and_database_of_a_started_server_are_private(auth_server):
+    state_path = auth_server.home / "bimlabel-server.json"
+    text = state_path.read_text()
+    assert json.loads(text)["auth"] is True
+    assert auth_server.secret.split(":")[1] not in text  # only that auth is on, never the secret
+    assert _mode(state_path) == 0o600
+    assert _mode(auth_server.home) == 0o700 and _mode(auth_server.home.parent) == 0o700
+    assert _mode(auth_server.home / "server.log") == 0o600
+    databases = [auth_server.home / name for name in ("prefect.db", "prefect.db-wal", "prefect.db-shm")]
+    assert all(path.is_file() for path in databases)  # Prefect's SQLite runs in WAL mode
+    assert [_mode(path) for path in databases] == [0o600, 0o600, 0o600]
+
+
+def test_a_run_finds_the_auth_server_and_gets_its_client_setting(auth_server, monkeypatch, capsys):
+    monkeypatch.setenv("PREFECT_HOME", str(auth_server.home))
+    monkeypatch.setenv("PREFECT_SERVER_API_AUTH_STRING", auth_server.secret)
+    monkeypatch.delenv("PREFECT_API_AUTH_STRING", raising=False)
+    state = server.running_state()
+    assert state is not None and state.auth and state.url == auth_server.url
+    assert server.client_settings_for(state.auth) == {"PREFECT_API_AUTH_STRING": auth_server.secret}
+    assert server.client_settings_for(False) == {}
+    assert cli.main(["server", "status"]) == cli.EXIT_OK
+    assert capsys.readouterr().out == f"running at {auth_server.url} with basic auth\n"
+    with pytest.raises(ValueError, match="runs with basic auth on"):
+        server.start(port=auth_server.port)  # without auth: the one running is not what was asked for
+    monkeypatch.setenv("PREFECT_API_AUTH_STRING", "nightly:own")
+    assert server.client_settings_for(True) == {}  # the user's own client setting wins
+    monkeypatch.delenv("PREFECT_API_AUTH_STRING")
+    monkeypatch.delenv("PREFECT_SERVER_API_AUTH_STRING")
+    with pytest.raises(ValueError, match="set PREFECT_SERVER_API_AUTH_STRING"):
+        server.client_settings_for(True)
+
+
+def test_start_refuses_a_port_another_prefect_server_serves(auth_server, tmp_path, monkeypatch):
+    """That server answers the health check: the new one must not take its answer for its own."""
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "home"))
+    with pytest.raises(ValueError, match=f"^port {auth_server.port} on 127.0.0.1 is busy"):
+        server.start(port=auth_server.port)
+    assert not server.state_file().exists()
+
+
+def test_start_refuses_a_port_another_program_listens_on(tmp_path, monkeypatch):
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "home"))
+    with socket.socket() as other:
+        other.bind(("127.0.0.1", 0))
+        other.listen()
+        port = other.getsockname()[1]
+        started = time.monotonic()
+        with pytest.raises(ValueError, match=f"^port {port} on 127.0.0.1 is busy"):
+            server.start(port=port)
+        assert time.monotonic() - started < 2  # refused before any server is launched
+    assert not server.state_file().exists()
+
+
+@pytest.mark.parametrize("record", ["pid-reused", "older-record"])
+def test_a_recorded_pid_that_names_another_process_is_never_signalled(record, auth_server, tmp_path, monkeypatch,
+                                                                       capsys):
+    """The recorded server is gone and the system gave its pid to another process (here a `sleep` in a
+    session of its own, as the server was): status says not running even though a server answers at
+    the recorded URL, and stop signals nothing and removes the stale record."""
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path))
+    other = subprocess.Popen(["sleep", "60"], start_new_session=True)
+    try:
+        state = {"pid": other.pid, "url": auth_server.url}
+        if record == "pid-reused":
+            state.update(auth=True, started="1", command=f"{sys.executable} -m uvicorn --factory flows.prefect_app")
+        server.state_file().write_text(json.dumps(state))
+        assert server.running_server() is None
+        assert cli.main(["server", "status"]) == cli.EXIT_OK
+        assert capsys.readouterr().out == "not running\n"
+        assert server.stop() == "stale"
+        assert not server.state_file().exists()
+        time.sleep(0.2)
+        assert other.poll() is None  # not signalled
+        assert cli.main(["server", "stop"]) == cli.EXIT_OK
+        assert capsys.readouterr().out == "no server was running\n"
+    finally:
+        other.kill()
+        other.wait()
+
+
+def test_a_processs_identity_tells_a_reused_pid_apart():
+    """Start time and command line, from /proc on Linux and from ps(1) elsewhere."""
+    first = subprocess.Popen(["sleep", "60"])
+    try:
+        deadline = time.monotonic() + 10
+        identity = server._process_identity(first.pid)
+        while identity is not None and identity[1] == "" and time.monotonic() < deadline:
+            time.sleep(0.01)  # Popen returns as exec closes its pipe, a moment before the kernel sets argv
+            identity = server._process_identity(first.pid)
+        assert identity is not None and identity[1] == "sleep 60"
+        assert server._process_identity(first.pid) == identity
+        ps_identity = server._ps_identity(first.pid)
+        assert ps_identity is not None and ps_identity[1] == "sleep 60"
+        assert "pytest" in server._ps_identity(os.getpid())[1]
+    finally:
+        first.kill()
+        first.wait()
+    assert server._process_identity(first.pid) is None and server._ps_identity(first.pid) is None
+
+
+def test_start_with_auth_takes_the_secret_from_the_environment_only(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "home"))
+    monkeypatch.delenv("PREFECT_SERVER_API_AUTH_STRING", raising=False)
+    assert cli.main(["server", "start", "--auth", "--port", str(server._free_port())]) == cli.EXIT_BAD_INPUT
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "set PREFECT_SERVER_API_AUTH_STRING" in error
+    monkeypatch.setenv("PREFECT_SERVER_API_AUTH_STRING", "")
+    with pytest.raises(ValueError, match="set PREFECT_SERVER_API_AUTH_STRING"):
+        server.start(port=server._free_port(), auth=True)
+    monkeypatch.setenv("PREFECT_SERVER_API_AUTH_STRING", "no-colon")
+    with pytest.raises(ValueError, match="must have the form user:password"):
+        server.start(port=server._free_port(), auth=True)
+    assert not (tmp_path / "home").exists()
