@@ -88,3 +88,52 @@ def test_two_inputs_of_one_name_get_their_own_copies(tmp_path):
     second = input_copy_path("smb://nas/b/model.ifc", tmp_path, "model.ifc")
     assert first != second and first.name == second.name == "model.ifc"
     assert input_copy_path("smb://nas/a/model.ifc", tmp_path, "model.ifc") == first
+
+
+def without_one_column(model: Path, target: Path) -> Path:
+    """The model with its first column (by GlobalId) removed: what a weekly model update looks like."""
+    import ifcopenshell
+
+    file = ifcopenshell.open(str(model))
+    column = sorted(file.by_type("IfcColumn"), key=lambda e: e.GlobalId)[0]
+    file.remove(column)
+    file.write(str(target))
+    return target
+
+
+def test_an_ifc_model_replaced_on_sftp_between_runs_gives_the_dataset_of_a_clean_run(truth_site, sftp_server,
+                                                                                      tmp_path):
+    remote = sftp_server.root / "remote-model" / "frame.ifc"
+    remote.parent.mkdir()
+    shutil.copy(truth_site.parent / "model" / "frame.ifc", remote)
+    site = tmp_path / "site"
+    site.mkdir()
+    for name in ("truth", "photos"):
+        (site / name).symlink_to(truth_site.parent / name)
+    shutil.copy(truth_site.parent / "schedule.csv", site / "schedule.csv")
+    storage = '\n[storage.sftp]\npassword_env = "BIMLABEL_SFTP_PASSWORD"\nlook_for_keys = false\n'
+    url = sftp_server.url("remote-model", "frame.ifc")
+    text = truth_site.read_text().replace('ifc = ["model/frame.ifc"]', f'ifc = ["{url}"]')
+    text = text.replace('schedule = "schedule.csv"\n', f'schedule = "schedule.csv"\n{storage}', 1)
+    (site / truth_site.name).write_text(text)
+    env = {"BIMLABEL_SFTP_PASSWORD": sftp_server.password}
+    out = tmp_path / "out"
+    first = bimlabel("label", site / truth_site.name, "--out", out, "--date", DATE, "--quiet", env=env)
+    assert first.returncode == 0, first.stderr[-3000:]
+    before = tree_digest(out / "demo_truth" / "dataset")
+
+    without_one_column(truth_site.parent / "model" / "frame.ifc", remote)  # the model of the next week
+    stat = remote.stat()
+    os.utime(remote, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**10))
+    second = bimlabel("label", site / truth_site.name, "--out", out, "--date", DATE, "--quiet", env=env)
+    assert second.returncode == 0, second.stderr[-3000:]
+    after = tree_digest(out / "demo_truth" / "dataset")
+
+    clean_site = tmp_path / "clean"
+    shutil.copytree(truth_site.parent, clean_site, symlinks=True)
+    shutil.copy(remote, clean_site / "model" / "frame.ifc")
+    clean = bimlabel("label", clean_site / truth_site.name, "--out", tmp_path / "clean-out", "--date", DATE,
+                     "--quiet")
+    assert clean.returncode == 0, clean.stderr[-3000:]
+    assert after == tree_digest(tmp_path / "clean-out" / "demo_truth" / "dataset")
+    assert after != before
