@@ -699,6 +699,31 @@ def fetch_location(url: str, dest: str | os.PathLike[str], storage_options: Mapp
     return dest
 
 
+def input_copy_path(location: str, cache_dir: str | os.PathLike[str], name: str) -> Path:
+    """Where the copy of a remote input lives: ``cache_dir/inputs/<digest of the URL>/<name>``, so two
+    inputs of one name (``a/model.ifc``, ``b/model.ifc``) never share a copy, and the copy keeps the
+    name that the caches keyed by file content also hash."""
+    return Path(cache_dir) / "inputs" / hashlib.sha256(location.encode()).hexdigest()[:16] / name
+
+
+def is_current_copy(url: str, dest: str | os.PathLike[str], storage_options: Mapping[str, Any] | None = None,
+                    retries: int = 3, backoff_s: Sequence[float] = DEFAULT_BACKOFF_S) -> bool:
+    """Whether the copy at `dest` (made by fetch_location) is of the location as the storage holds it
+    now, by fingerprint; False where the storage gives no version (only a download would tell).
+    Writes nothing. StorageError as fetch_location's."""
+    dest = Path(dest)
+    stored = _stored_fingerprint(dest)
+    if stored is None:
+        return False
+    connector = _Connector(url, storage_options or {}, retries, backoff_s)
+    try:
+        record, _ = connector.call(lambda fs: _remote_fingerprint(fs, connector))
+    except _Failure as failure:
+        raise connector.error(failure, "listing", thing="file or folder") from None
+    hashed = any(not entry["version"] for entry in record["entries"])
+    return not hashed and record == stored and _copy_matches(dest, record)
+
+
 def _refresh(fs: Any, connector: _Connector, dest: Path, stored: dict[str, Any] | None) -> FetchOutcome:
     """One attempt of fetch_location: fingerprint the location, keep or replace the copy."""
     record = _remote_fingerprint(fs, connector)

@@ -27,11 +27,8 @@ def image_size(path: str | Path) -> tuple[int, int]:
             if head.startswith(b"\x89PNG\r\n\x1a\n") and head[12:16] == b"IHDR":
                 width, height = struct.unpack(">II", head[16:24])
                 return int(width), int(height)
-            if head.startswith(b"\xff\xd8"):
-                fh.seek(-16, 2)
-                if b"\xff\xd9" not in fh.read():
-                    raise ValueError(f"{path}: truncated JPEG (no end-of-image marker)")
-                fh.seek(2)
+            if head.startswith(b"\xff\xd8"):  # truncation is check_photo_decodes's (data may follow EOI:
+                fh.seek(2)                      # motion photos, maker trailers)
                 return _jpeg_size(path, fh)
     except OSError as exc:
         raise ValueError(f"{path}: cannot read the photo: {exc.strerror or exc}") from None
@@ -108,6 +105,8 @@ def _check_jpeg_decodes(path: Path, data: bytes) -> None:
     import simplejpeg
 
     _check_jpeg_headers(path, data)
+    if b"\xff\xd9" not in data:
+        raise ValueError(f"{path}: truncated JPEG (no end-of-image marker)")
     try:
         colorspace = simplejpeg.decode_jpeg_header(data, strict=True)[2]
         simplejpeg.decode_jpeg(data, colorspace="CMYK" if colorspace in ("CMYK", "YCCK") else "GRAY",
@@ -119,7 +118,7 @@ def _check_jpeg_decodes(path: Path, data: bytes) -> None:
         raise ValueError(f"{path}: the JPEG does not decode: {_one_line(str(exc))}") from None
 
 
-MAX_STRAY_BYTES = 16
+MAX_STRAY_BYTES = 64
 """Stray bytes before the end marker that are padding, not a garbled scan (which leaves thousands)."""
 _STRAY_BYTES_BEFORE_EOI = re.compile(r"(\d+) extraneous bytes before marker 0xd9", re.IGNORECASE)
 

@@ -20,7 +20,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from bimlabel_core.atomic_files import remove_stale_temporaries
+from bimlabel_core.atomic_files import TEMPORARY_PATTERN, remove_stale_temporaries
 
 LOCK_FILE = ".bimlabel.lock"
 POLL_S = 0.5
@@ -96,8 +96,8 @@ def _write_holder(fd: int) -> None:
 
 
 LEFTOVER_FOLDERS = ("", "report", "report/visibility", "cache", "cache/batches", "cache/models", "cache/inputs")
-"""Folders of OUT/<site> where runs write temporaries; the folders in cache/observations, cache/images and
-cache/inputs too."""
+"""Folders of OUT/<site> where runs write temporaries; the folders in cache/observations and cache/inputs,
+and every folder below cache/images, too."""
 
 
 def remove_run_leftovers(site_out: str | os.PathLike[str]) -> list[Path]:
@@ -105,11 +105,14 @@ def remove_run_leftovers(site_out: str | os.PathLike[str]) -> list[Path]:
     lock. Returns what was removed."""
     site_out = Path(site_out)
     folders = [site_out / name for name in LEFTOVER_FOLDERS]
-    for parent in ("observations", "images", "inputs"):
+    for parent in ("observations", "inputs"):
         try:
             folders += [Path(entry.path) for entry in os.scandir(site_out / "cache" / parent) if entry.is_dir()]
         except FileNotFoundError:
             pass
+    for root, dirs, _ in os.walk(site_out / "cache" / "images"):  # photos may sit in sub-folders
+        dirs[:] = [d for d in dirs if not TEMPORARY_PATTERN.match(d)]
+        folders.append(Path(root))
     removed: list[Path] = []
     for folder in folders:
         removed += remove_stale_temporaries(folder)

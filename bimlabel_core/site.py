@@ -250,6 +250,10 @@ def read_site(path: str | os.PathLike[str]) -> Site:
         raise ValueError(f"{path}: site file not found") from None
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read the site file: {exc.strerror or exc}") from None
     ctx = _Context(path, path.parent)
     ctx.check_keys(data, "", TOP_LEVEL_KEYS, required=("name", "ifc", "observations"))
 
@@ -436,11 +440,28 @@ def _storage_table(ctx: _Context, table: dict[str, Any], key: str, path: tuple[s
             raise ctx.error(dotted, f"secrets are not read from the site file; write {name}{ENV_SUFFIX} "
                                     "= \"VARIABLE\" and set that environment variable")
         else:
+            if isinstance(option, list):
+                _refuse_secrets_in_list(ctx, option, dotted)
             options[name] = option
     for name in env_names:
         if name in options:
             raise ctx.error(f"{key}.{name}", f"given both directly and as {name}{ENV_SUFFIX}; keep one")
     return MappingProxyType(options)
+
+
+def _refuse_secrets_in_list(ctx: _Context, items: list, key: str) -> None:
+    """Tables inside an array of storage options may not hold secrets either (no ``_env`` there)."""
+    for i, item in enumerate(items):
+        where = f"{key}[{i}]"
+        if isinstance(item, list):
+            _refuse_secrets_in_list(ctx, item, where)
+        elif isinstance(item, dict):
+            for name, value in item.items():
+                if is_secret_option(str(name)) and not isinstance(value, bool):
+                    raise ctx.error(f"{where}.{name}", "secrets are not read from the site file, and an array "
+                                                       "of tables cannot name an environment variable")
+                if isinstance(value, dict | list):
+                    _refuse_secrets_in_list(ctx, [value] if isinstance(value, dict) else value, f"{where}.{name}")
 
 
 def _dataset(ctx: _Context, value: Any) -> DatasetConfig:

@@ -20,7 +20,7 @@ from bimlabel_core.atomic_files import write_bytes_atomically
 from bimlabel_core.batch_summary import is_labelled_batch
 from bimlabel_core.categories import CategoryConfig, read_category_config
 from bimlabel_core.dataset_writer import DatasetSettings
-from bimlabel_core.fetch import is_fetched
+from bimlabel_core.fetch import input_copy_path, is_fetched
 from bimlabel_core.ifc_model import IngestSettings, ZipLimits
 from bimlabel_core.label_job import LabelJob
 from bimlabel_core.preflight import check_site_inputs
@@ -29,7 +29,7 @@ from bimlabel_core.schedule_cache import schedule_table
 from bimlabel_core.site import COMPUTED, is_url, read_site
 from flows.plain_parameters import plain_parameter_flow
 from flows.task_runners import DASK_WORKERS, THREAD_WORKERS, task_runner_for
-from tasks.fetch import fetch_photos, input_copy_path, list_photos, local_input
+from tasks.fetch import fetch_photos, list_photos, local_input
 from tasks.model import load_model_folder
 from tasks.poses import observation_cameras
 from tasks.render import cached_batches, label_batch, release_labelling_memory
@@ -158,7 +158,7 @@ def label_site(site_file: str, out: str = "out", dates: list[str] | None = None,
 
 
 def _name_remote_inputs(message: str, site, cache: Path) -> str:
-    """`message` with each copy of a remote input (tasks.fetch.input_copy_path) replaced by its URL."""
+    """`message` with each copy of a remote input (bimlabel_core.fetch.input_copy_path) replaced by its URL."""
     import re
 
     locations = [*site.ifc, site.schedule, site.categories]

@@ -130,7 +130,7 @@ def dry_run(site, dates: list[str] | None) -> str:
 def check_site_inputs(site_file: Path, dates: list[str] | None, backend: str | None, out: Path | None = None):
     """The site file, validated, with every local input it names present and, with `out` given, parsed
     (bimlabel_core.preflight, against the caches under OUT/<name>); ValueError (exit 2, nothing
-    written) naming the file and the problem otherwise. Remote inputs are parsed when fetched."""
+    written) naming the file and the problem otherwise."""
     from bimlabel_core.render import BACKENDS
     from bimlabel_core.site import is_url, read_site
 
@@ -148,14 +148,8 @@ def check_site_inputs(site_file: Path, dates: list[str] | None, backend: str | N
     for key, location in local:
         if location and not is_url(location) and not Path(location).exists():
             raise ValueError(f"{site.path}: {key}: {location} does not exist")
-    remote = [obs.images for obs in observations if is_url(obs.images)]
-    if remote:  # a wrong password or an unreachable NAS ends here, in one line, before any output
-        from bimlabel_core.fetch import list_images, storage_options_for
-
-        for url in remote:
-            if not list_images(url, storage_options_for(url, site)):
-                raise ValueError(f"{site.path}: {url}: no photos there")
-    if out is not None:
+    if out is not None:  # remote photo folders are listed there: a wrong password or an unreachable NAS
+        # ends in one line, before any output
         from bimlabel_core.preflight import check_site_inputs as parse_site_inputs
 
         parse_site_inputs(site, dates, Path(out) / site.name)

@@ -86,7 +86,10 @@ def running_state() -> ServerState | None:
     state = _read_state(state_file())
     if state is None or not _is_recorded_process(state):
         return None
-    return state if _healthy(state.url, auth_string=_client_auth_string() if state.auth else None) else None
+    auth_string = _client_auth_string() if state.auth else None
+    # the recorded process is ours: a slow answer on a busy machine is still an answer
+    answers = _healthy(state.url, auth_string=auth_string) or _healthy(state.url, 3.0, auth_string)
+    return state if answers else None
 
 
 def running_server() -> str | None:
@@ -340,7 +343,14 @@ class TemporaryServer:
     def __init__(self) -> None:
         home = local_database.make_prefect_home()
         self.log_path = home / "bimlabel-run-server.log"
-        self.full_start = not (settings := local_database.start_settings())
+        settings = local_database.start_settings()
+        self._migration_lock = None
+        if not settings:  # a full start migrates the database: one server at a time does that
+            self._migration_lock = _hold_migration_lock(home)
+            settings = local_database.start_settings()  # another run's server may have just done it
+            if settings:
+                self._release_migration_lock()
+        self.full_start = not settings
         local_database.prepare_database()
         self._auth_string = os.environ.get(SERVER_AUTH_VARIABLE) or None
         self.auth = self._auth_string is not None
@@ -363,13 +373,39 @@ class TemporaryServer:
         if self.full_start:
             local_database.record_started()
             self.full_start = False
+        self._release_migration_lock()
         return self.api_url
+
+    def _release_migration_lock(self) -> None:
+        if self._migration_lock is not None:
+            os.close(self._migration_lock)  # closing the descriptor releases its flock
+            self._migration_lock = None
 
     def stop(self) -> None:
         """SIGTERM, without waiting: the server shuts down gracefully on its own (SQLite keeps every
         committed write), and the run's command returns at once."""
         if self.process.poll() is None:
             self.process.terminate()
+
+
+def _hold_migration_lock(home: Path, timeout_s: float = START_TIMEOUT_S) -> int:
+    """An exclusive flock on PREFECT_HOME/bimlabel-migrate.lock, waited for (two runs starting on a new
+    database would both migrate it, and one would fail on the other's half-done migration); its
+    descriptor. The kernel releases it when this process ends."""
+    import fcntl
+
+    fd = os.open(home / "bimlabel-migrate.lock", os.O_RDWR | os.O_CREAT, 0o600)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return fd
+        except BlockingIOError:
+            if time.monotonic() > deadline:
+                os.close(fd)
+                raise ValueError(f"{home}: another run's Prefect server has been migrating the database for "
+                                 f"over {timeout_s:.0f} s") from None
+            time.sleep(0.1)
 
 
 def _free_port() -> int:

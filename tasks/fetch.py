@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 from prefect import get_run_logger, task
@@ -44,17 +43,10 @@ def fetch_photos(files: list[fetch.RemoteFile], url: str, site: Site, dest_dir: 
     return {"failed": [list(f) for f in report.failed], "bytes": report.bytes_fetched}
 
 
-def input_copy_path(location: str, cache_dir: Path, name: str) -> Path:
-    """Where the copy of a remote input lives: ``cache_dir/inputs/<digest of the URL>/<name>``, so two
-    inputs of one name (``a/model.ifc``, ``b/model.ifc``) never share a copy, and the copy keeps the
-    name that the caches keyed by file content also hash."""
-    return cache_dir / "inputs" / hashlib.sha256(location.encode()).hexdigest()[:16] / name
-
-
 def local_input(location: str, site: Site, cache_dir: Path, name: str) -> str:
     """A local path for an input (model file, reconstruction, table): itself, or its copy in the cache,
     revalidated against the storage on every call (fetched again when the remote one changed)."""
     if not is_url(location):
         return location
-    dest = input_copy_path(location, cache_dir, name)
+    dest = fetch.input_copy_path(location, cache_dir, name)
     return str(fetch.fetch_location(location, dest, fetch.storage_options_for(location, site)))

@@ -120,7 +120,7 @@ def test_a_progressive_jpeg_cut_short_with_an_end_marker_is_refused(tmp_path):
 def test_a_jpeg_cut_without_an_end_marker_is_refused(tmp_path):
     data = encoded(photo())
     path = write(tmp_path, "cut.jpg", data[:len(data) // 2])
-    assert_refused(path, "the JPEG does not decode")
+    assert_refused(path, "truncated JPEG \\(no end-of-image marker\\)")
 
 
 def test_a_zeroed_huffman_table_is_refused_naming_its_segment(tmp_path):
@@ -217,4 +217,11 @@ def test_a_missing_photo_is_refused_naming_it(tmp_path):
 def test_a_few_stray_bytes_before_the_end_marker_are_accepted(tmp_path):
     data = encoded(photo())
     path = write(tmp_path, "padded.jpg", data[:-2] + b"\x12\x34" + data[-2:])  # as some cameras write
+    check_photo_decodes(path)
+
+
+def test_a_jpeg_followed_by_other_data_is_a_photo(tmp_path):
+    """Motion photos (an MP4 after the JPEG's end marker) and maker trailers decode as their JPEG."""
+    path = write(tmp_path, "motion.jpg", encoded(photo()) + b"\x00\x00\x00\x18ftypmp42" + bytes(range(256)) * 40)
+    assert image_size(path) == (320, 240)
     check_photo_decodes(path)

@@ -68,7 +68,7 @@ def test_waiting_gives_up_after_the_timeout(tmp_path):
 
 def test_taking_the_lock_removes_what_killed_runs_left_behind(tmp_path):
     batches = tmp_path / "cache" / "batches"
-    images = tmp_path / "cache" / "images" / "2015-06-26"
+    images = tmp_path / "cache" / "images" / "2015-06-26" / "cam1"
     batches.mkdir(parents=True)
     images.mkdir(parents=True)
     done = batches / "0123abcd"

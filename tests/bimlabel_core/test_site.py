@@ -321,3 +321,22 @@ def test_bad_dataset_and_model_settings_name_the_key(tmp_path, tail, message):
     path = _write(tmp_path, text)
     with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: {message}"):
         read_site(path)
+
+
+@pytest.mark.parametrize("table", ['client_kwargs = {x = [{aws_secret_access_key = "abc"}]}',
+                                   '[[storage.s3.client_kwargs.y]]\napi_token = "abc"'])
+def test_secrets_inside_arrays_of_tables_are_refused(tmp_path, table):
+    path = tmp_path / "site.toml"
+    head = ('name = "s"\nifc = ["m.ifc"]\n[[observations]]\ndate = 2026-01-01\nimages = "p"\n'
+            'reconstruction = "r"\nregistration = "identity"\n')
+    path.write_text(head + ("[storage.s3]\n" + table if table.startswith("client") else "[storage.s3]\n" + table)
+                    + "\n")
+    with pytest.raises(ValueError, match=r"site.toml: storage\.s3\.client_kwargs\..*(aws_secret_access_key|api_token)"):
+        read_site(path)
+
+
+def test_a_site_file_that_is_not_utf8_is_one_line_naming_it(tmp_path):
+    path = tmp_path / "site.toml"
+    path.write_bytes(b'name = "s"\n# \xff\xfe\n')
+    with pytest.raises(ValueError, match=rf"^{path}: not UTF-8 text"):
+        read_site(path)

@@ -1,6 +1,7 @@
 """Nightly runs that stay correct, through the command line: bad input refused before anything is
 written, overlapping runs into one output, what killed runs leave behind, unexpected errors."""
 
+import os
 import re
 import shutil
 import subprocess
@@ -91,9 +92,38 @@ def category_named_like_a_path(site: Path) -> str:
     return "category '/tmp/evil' is not a valid name"
 
 
+def remote_bad_schedule(site: Path) -> str:
+    bad_schedule(site)
+    edit(site, 'schedule = "schedule.csv"', f'schedule = "file://{site.parent}/schedule.csv"')
+    return f"file://{site.parent}/schedule.csv:2: planned_finish 'next tuesday'"
+
+
+def remote_broken_ifc(site: Path) -> str:
+    broken_ifc_syntax(site)
+    edit(site, 'ifc = ["model/frame.ifc"]', f'ifc = ["file://{site.parent}/model/frame.ifc"]')
+    return "frame.ifc: cannot parse IFC"
+
+
+def missing_remote_as_built(site: Path) -> str:
+    edit(site, 'reconstruction = "truth/2026-04-15"',
+         f'reconstruction = "truth/2026-04-15"\nas_built = "file://{site.parent}/nowhere.csv"')
+    return f"file://{site.parent}/nowhere.csv"
+
+
+def bad_4d_date_in_the_ifc(site: Path) -> str:
+    shared = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "ifc" / "samples"
+    lines = (shared / "construction-scheduling-task.ifc").read_text().splitlines(keepends=True)
+    row = next(i for i, line in enumerate(lines) if "IFCTASKTIME(" in line)
+    lines[row] = re.sub(r"'\d{4}-\d\d-\d\dT[\d:]+'", "'next tuesday'", lines[row], count=1)
+    (site.parent / "model" / "frame.ifc").write_text("".join(lines))
+    edit(site, 'schedule = "schedule.csv"\n', "")
+    return "frame.ifc: cannot read the 4D schedule"
+
+
 @pytest.mark.parametrize("make_bad", [broken_ifc_syntax, ifczip_bomb, bad_schedule, binary_schedule, bad_as_built,
                                       bad_colmap_model, unknown_storage_option, nested_secret,
-                                      category_named_like_a_path])
+                                      category_named_like_a_path, remote_bad_schedule, remote_broken_ifc,
+                                      missing_remote_as_built, bad_4d_date_in_the_ifc])
 def test_bad_input_is_one_line_exit_2_and_nothing_written(truth_site, tmp_path, make_bad):
     site = site_copy(truth_site, tmp_path / "site")
     expected = make_bad(site)
@@ -112,8 +142,10 @@ def test_two_runs_at_once_into_one_output_each_leave_the_clean_dataset(clean_run
     command = [sys.executable, "-m", "flows.cli", "label", str(truth_site), "--quiet"]
     for trial in range(3):
         out = tmp_path / f"out{trial}"
+        # the first trial on a Prefect home of its own: both runs' servers find a database to migrate
+        env = {**os.environ, "PREFECT_HOME": str(tmp_path / "new-prefect-home")} if trial == 0 else None
         runs = [subprocess.Popen([*command, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                 text=True) for _ in range(2)]
+                                 text=True, env=env) for _ in range(2)]
         results = [(run.wait(timeout=600), run.stdout.read(), run.stderr.read()) for run in runs]
         for code, stdout, stderr in results:
             assert code == 0, stdout + stderr
@@ -170,16 +202,30 @@ def test_an_unexpected_error_is_one_line_naming_the_log_with_its_traceback(tmp_p
     assert "Traceback" in log.read_text() and "def broken" not in line
 
 
-def test_a_failure_inside_the_flow_is_one_line_with_the_tracebacks_in_the_log(truth_site, tmp_path):
-    site = site_copy(truth_site, tmp_path / "site")
-    bad_schedule(site)  # a remote schedule is parsed by the flow, once fetched
-    edit(site, 'schedule = "schedule.csv"', f'schedule = "file://{site.parent}/schedule.csv"')
-    result = bimlabel("label", site, "--out", tmp_path / "out", "--quiet",
-                      env={"XDG_STATE_HOME": str(tmp_path / "state")})
-    assert result.returncode == 2, result.stderr
-    (line,) = result.stderr.strip().splitlines()
-    assert f"file://{site.parent}/schedule.csv:2: planned_finish 'next tuesday'" in line
-    assert "Traceback" not in result.stdout
-    match = re.search(r"\(details in (.+)\)$", line)
-    assert match, line
-    assert "Traceback" in Path(match.group(1)).read_text()
+def test_failed_runs_tracebacks_go_to_the_log_file_not_the_terminal(tmp_path, monkeypatch):
+    import io
+    import logging
+
+    from flows.run_log import RunLog
+
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    terminal = io.StringIO()
+    console = logging.StreamHandler(terminal)
+    root = logging.getLogger()
+    root.addHandler(console)
+    try:
+        log = RunLog("label")
+        log.divert_run_errors()
+        try:
+            raise ValueError("x.csv:2: planned_finish 'next tuesday' is not an ISO date")
+        except ValueError:
+            logging.getLogger("prefect.test.task_runs").error("Task run failed with exception", exc_info=True)
+        logging.getLogger("prefect.test.flow_runs").warning("Finished in state Failed")
+        logging.getLogger("bimlabel").error("an error of our own stays on the terminal")
+    finally:
+        root.removeHandler(console)
+    shown = terminal.getvalue()
+    assert "Traceback" not in shown and "Task run failed" not in shown
+    assert "Finished in state Failed" in shown and "an error of our own" in shown
+    assert log.hint() == f" (details in {log.path})"
+    assert "Traceback" in log.path.read_text() and "next tuesday" in log.path.read_text()

@@ -82,7 +82,7 @@ def test_prefect_retries_a_listing_only_when_the_server_was_unreachable():
 
 
 def test_two_inputs_of_one_name_get_their_own_copies(tmp_path):
-    from tasks.fetch import input_copy_path
+    from bimlabel_core.fetch import input_copy_path
 
     first = input_copy_path("smb://nas/a/model.ifc", tmp_path, "model.ifc")
     second = input_copy_path("smb://nas/b/model.ifc", tmp_path, "model.ifc")
