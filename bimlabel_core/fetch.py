@@ -39,6 +39,7 @@ from typing import Any, Literal, TypeVar
 from urllib.parse import urlsplit, urlunsplit
 
 from bimlabel_core.atomic_files import replace_folder, temporary_name, write_bytes_atomically
+from bimlabel_core.output_names import check_photo_name
 from bimlabel_core.site import ENV_SUFFIX, Site, StorageConfig, is_secret_option, protocol_of
 
 log = logging.getLogger(__name__)
@@ -643,9 +644,7 @@ def _server_gates(server: tuple) -> tuple[threading.Lock, threading.BoundedSemap
 
 
 def _check_name(name: str, url: str) -> None:
-    parts = name.split("/")
-    if not name or name.startswith("/") or "\\" in name or any(p in ("", ".", "..") for p in parts):
-        raise ValueError(f"{redact_url(url)}: file name {name!r} is not a relative path inside the folder")
+    check_photo_name(name, redact_url(url))
 
 
 def _relative_name(path: str, root: str, url: str) -> str:

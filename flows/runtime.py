@@ -100,17 +100,14 @@ def _plain_http_ca_bundle() -> Path:
 
 
 def dry_run(site, dates: list[str] | None) -> str:
-    """Check what a run would read, without Prefect and without rendering: the model files open as
-    IFC, each reconstruction loads, and its posed photos are present. ValueError for a problem."""
+    """What a run would read, without Prefect and without rendering, once the pre-flight
+    (check_site_inputs with `out`) has parsed every input: each reconstruction's posed photos and
+    whether they are present. ValueError for a problem."""
     from bimlabel_core.fetch import list_images, storage_options_for
-    from bimlabel_core.ifc_model import open_ifc
     from bimlabel_core.poses import load_reconstruction
     from bimlabel_core.site import is_url
 
-    lines = [f"site {site.name}: {len(site.ifc)} IFC file(s)"]
-    for path in site.ifc:
-        if not is_url(path):
-            open_ifc(path)
+    lines = [f"site {site.name}: {len(site.ifc)} IFC file(s)"]  # parsed by the pre-flight before this
     for obs in site.observations_for(dates):
         date = obs.date.isoformat()
         listed = {f.name for f in list_images(obs.images, storage_options_for(obs.images, site))}
