@@ -22,15 +22,15 @@ WORK = Path(__file__).resolve().parent / ".work" / "accuracy"
 def bench_accuracy(quick: bool = False) -> Path:
     import pycolmap
 
-    from bimlabel_core.cache import load_model
-    from bimlabel_core.camera_models import Camera
-    from bimlabel_core.dataset_writer import read_dataset
-    from bimlabel_core.ifc_model import IngestSettings
+    from bimlabel_core.bim.ifc_model import IngestSettings
+    from bimlabel_core.bim.model_cache import load_model
+    from bimlabel_core.cameras.camera_models import Camera
+    from bimlabel_core.dataset.writer import read_dataset
     from bimlabel_core.synth.demo_site import _observation, _write_gcp, write_reconstruction
     from bimlabel_core.synth.photos import PhotoRenderer
     from bimlabel_core.synth.sfm import run_sfm
     from bimlabel_core.synth.trajectory import camera_centre, orbit
-    from bimlabel_core.validate import validate_labels
+    from bimlabel_core.validation.validate import validate_labels
 
     files = sorted(SHARED.glob("*.ifczip"))
     if WORK.exists():

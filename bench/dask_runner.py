@@ -32,8 +32,8 @@ import json, sys, time
 start = time.perf_counter()
 import numpy as np
 import pyarrow.parquet as pq
-from bimlabel_core.label_batch import LabelJob, _model, _renderer
-from bimlabel_core.poses import read_camera_table
+from bimlabel_core.labels.label_batch import LabelJob, _model, _renderer
+from bimlabel_core.cameras.poses import read_camera_table
 imported = time.perf_counter()
 model_folder, states, cameras = sys.argv[1:4]
 job = LabelJob(model_folder=model_folder, states_path=states, cameras_path=cameras, image_names=(),

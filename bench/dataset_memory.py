@@ -1,4 +1,4 @@
-"""Peak memory of the dataset writer (bimlabel_core.dataset_writer.write_dataset) against the number of
+"""Peak memory of the dataset writer (bimlabel_core.dataset.writer.write_dataset) against the number of
 photos: synthetic labelled batch folders of 1,000 and 100,000 photos (quick: 1,000 and 10,000), each
 dataset written in a fresh process; the goal is the large one's peak within 1.2x of the small one's.
 
@@ -59,8 +59,8 @@ def make_site(root: Path, photos: int) -> list[dict]:
     """Batch folders and photos for `photos` photos under root; the observation manifests."""
     import cv2
 
-    from bimlabel_core.batch_summary import summary_bytes
-    from bimlabel_core.output_names import label_png_name, overlay_name
+    from bimlabel_core.files.output_names import label_png_name, overlay_name
+    from bimlabel_core.labels.batch_summary import summary_bytes
 
     rng = np.random.default_rng(0)
     pool = _label_pool(rng)
@@ -106,7 +106,7 @@ def make_site(root: Path, photos: int) -> list[dict]:
 
 def _child(manifests_path: str, site_out: str) -> None:
     """In a fresh process: write the dataset, then rerun with nothing changed; prints the figures."""
-    from bimlabel_core.dataset_writer import DatasetSettings, write_dataset
+    from bimlabel_core.dataset.writer import DatasetSettings, write_dataset
 
     manifests = json.loads(Path(manifests_path).read_text())
     settings = DatasetSettings(categories=CATEGORIES)

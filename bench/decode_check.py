@@ -1,4 +1,4 @@
-"""The decode check of a 20 MP photo (bimlabel_core.image_header.check_photo_decodes) beside the render
+"""The decode check of a 20 MP photo (bimlabel_core.files.image_header.check_photo_decodes) beside the render
 of that photo and beside a full OpenCV decode; and what the check adds to a batch's loop, run before each
 render on the same thread or ahead of the renders on its own thread (as run_label_job runs it).
 
@@ -21,9 +21,9 @@ import numpy as np
 
 from bench.common import median_time, write_result
 from bench.render import camera
-from bimlabel_core.ifc_model import read_models
-from bimlabel_core.image_header import check_photo_decodes
-from bimlabel_core.label_batch import CHECKS_AHEAD, decode_checks
+from bimlabel_core.bim.ifc_model import read_models
+from bimlabel_core.files.image_header import check_photo_decodes
+from bimlabel_core.labels.label_batch import CHECKS_AHEAD, decode_checks
 from bimlabel_core.render.base import Scene, get_renderer
 from bimlabel_core.synth.ifc_builder import ModelBuilder, frame_building
 from bimlabel_core.synth.photos import PhotoRenderer

@@ -7,8 +7,8 @@ import time
 from pathlib import Path
 
 from bench.common import write_result
-from bimlabel_core.cache import load_model
-from bimlabel_core.ifc_model import IngestSettings, read_models
+from bimlabel_core.bim.ifc_model import IngestSettings, read_models
+from bimlabel_core.bim.model_cache import load_model
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "ifc" / "schependomlaan"
 KERNELS = ("hybrid-cgal-simple-opencascade", "opencascade")

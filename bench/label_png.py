@@ -1,5 +1,5 @@
 """A photo's two label PNGs (semantic, instance) from a rendered element index buffer: bimlabel's encoder
-(bimlabel_core.label_png, one pass over the buffer) beside OpenCV's cv2.imencode of the two value
+(bimlabel_core.labels.label_png, one pass over the buffer) beside OpenCV's cv2.imencode of the two value
 images (made beforehand, not timed), in the same run on the same buffers; and whether both decode the
 same."""
 
@@ -12,7 +12,7 @@ import numpy as np
 
 from bench.common import median_time, write_result
 from bench.render import POSE, camera, frame_scene
-from bimlabel_core.label_png import encode_label_pngs
+from bimlabel_core.labels.label_png import encode_label_pngs
 from bimlabel_core.render.base import get_renderer
 
 

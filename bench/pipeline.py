@@ -376,8 +376,8 @@ def _utc(text: str) -> float:
 
 
 def _label_job(site_out: Path, names: list[str], overlays: int = 0):
-    from bimlabel_core.categories import CategoryConfig
-    from bimlabel_core.label_batch import LabelJob
+    from bimlabel_core.bim.categories import CategoryConfig
+    from bimlabel_core.labels.label_batch import LabelJob
 
     cache = site_out / "cache"
     folder = cache / "observations" / OBSERVATION_DATE
@@ -389,7 +389,7 @@ def _label_job(site_out: Path, names: list[str], overlays: int = 0):
 
 
 def _run_job(site_out: Path, names: list[str], out: Path, overlays: int = 0) -> dict:
-    from bimlabel_core.label_batch import run_label_job
+    from bimlabel_core.labels.label_batch import run_label_job
 
     return run_label_job(_label_job(site_out, names, overlays), out)
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bimlabel_core.camera_models import Camera
+from bimlabel_core.cameras.camera_models import Camera
 from bimlabel_core.synth.demo_site import write_reconstruction  # noqa: F401  (used by pipeline.py)
 from bimlabel_core.synth.trajectory import look_at
 
@@ -60,7 +60,7 @@ def write_dense_model(path: Path, spec: SiteSpec) -> dict:
     """The frame IFC of ~spec.target_triangles triangles; returns what was written (counts, bbox_m)."""
     import ifcopenshell.api
 
-    from bimlabel_core.ifc_model import read_models
+    from bimlabel_core.bim.ifc_model import read_models
     from bimlabel_core.synth.ifc_builder import ModelBuilder, frame_building
 
     boxes = ModelBuilder.new()

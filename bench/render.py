@@ -12,8 +12,8 @@ import numpy as np
 
 from bench.common import median_time, peak_rss_mb, write_result
 from bench.painter import painter_numpy, painter_render
-from bimlabel_core.camera_models import Camera
-from bimlabel_core.labels import extract_labels
+from bimlabel_core.cameras.camera_models import Camera
+from bimlabel_core.labels.element_labels import extract_labels
 from bimlabel_core.render.base import Scene, get_renderer
 from bimlabel_core.synth.trajectory import look_at
 
@@ -147,7 +147,8 @@ def _opengl_columns(opengl, missing: str | None, numba, width: int, height: int,
 
 def _peak_memory_20mp() -> float:
     code = ("from bench.render import frame_scene, camera, POSE; from bimlabel_core.render.base import get_renderer;"
-            "from bimlabel_core.labels import extract_labels; from bench.common import peak_rss_mb; import json;"
+            "from bimlabel_core.labels.element_labels import extract_labels; from bench.common import peak_rss_mb;"
+            "import json;"
             "r = get_renderer('numba', frame_scene(61000)); c = camera(5472, 3648);"
             "x = r.render(c, POSE); extract_labels(x.element_index); r.full_silhouette_px(c, POSE, list(x.visible_px));"
             "print(json.dumps(peak_rss_mb()))")

@@ -19,7 +19,7 @@ from pathlib import Path
 from bench.common import median_time, write_result
 from bench.painter import painter_render
 from bench.render import POSE, camera, frame_scene
-from bimlabel_core.labels import extract_labels
+from bimlabel_core.labels.element_labels import extract_labels
 from bimlabel_core.render.base import get_renderer
 
 TRIANGLES = (10_000, 100_000, 1_000_000)

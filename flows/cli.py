@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     handler = {"inspect": _inspect, "label": _label, "validate": _validate, "demo": _demo,
                "server": _server}[args.command]
     if argv is None and args.command in ("label", "demo"):
-        from bimlabel_core.malloc_heap import limit_malloc_arenas
+        from bimlabel_core.runtime.malloc_heap import limit_malloc_arenas
 
         limit_malloc_arenas()  # before any thread starts, so that they all share two arenas
         atexit.register(_exit_without_teardown)  # first registered, so it runs after Prefect's exit hooks
@@ -128,9 +128,9 @@ def _exit_without_teardown() -> None:
 
 
 def _inspect(args: argparse.Namespace) -> int:
-    from bimlabel_core.cache import load_model
-    from bimlabel_core.ifc_model import IngestSettings
-    from bimlabel_core.model_summary import format_summary, summarise_model
+    from bimlabel_core.bim.ifc_model import IngestSettings
+    from bimlabel_core.bim.model_cache import load_model
+    from bimlabel_core.bim.model_summary import format_summary, summarise_model
 
     _quiet_ifcopenshell()
     settings = IngestSettings(duplicate_priority=tuple(args.prefer))
@@ -181,7 +181,7 @@ def _print_report(report: dict, site_out: Path) -> int:
 
 
 def _validate(args: argparse.Namespace) -> int:
-    from bimlabel_core.validation_report import run_validate
+    from bimlabel_core.validation.report import run_validate
 
     text, code = run_validate(args.auto, args.manual, args.json)
     print(text)

@@ -8,10 +8,10 @@ from pathlib import Path
 def run_demo(out: Path, quiet: bool = False) -> tuple[dict, dict]:
     """Returns (the labelling report of the SfM site, the validation summary); writes
     OUT/demo/report/validation.json. The generated site is reused when OUT/demo-site is complete."""
-    from bimlabel_core.dataset_writer import read_dataset
+    from bimlabel_core.dataset.writer import read_dataset
     from bimlabel_core.synth.demo_site import make_demo_site
-    from bimlabel_core.validate import validate_labels
-    from bimlabel_core.validation_report import write_validation_report
+    from bimlabel_core.validation.report import write_validation_report
+    from bimlabel_core.validation.validate import validate_labels
     from flows.label_site import label_site
 
     out = out.absolute()

@@ -16,17 +16,17 @@ from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 from prefect.task_runners import ThreadPoolTaskRunner
 
-from bimlabel_core.atomic_files import write_bytes_atomically
-from bimlabel_core.batch_summary import is_labelled_batch
-from bimlabel_core.categories import CategoryConfig, read_category_config
-from bimlabel_core.dataset_writer import DatasetSettings
-from bimlabel_core.fetch import input_copy_path, is_fetched
-from bimlabel_core.ifc_model import IngestSettings, ZipLimits
-from bimlabel_core.label_job import LabelJob
-from bimlabel_core.preflight import check_site_inputs
-from bimlabel_core.run_lock import output_lock
-from bimlabel_core.schedule_cache import schedule_table
-from bimlabel_core.site import COMPUTED, is_url, read_site
+from bimlabel_core.bim.categories import CategoryConfig, read_category_config
+from bimlabel_core.bim.ifc_model import IngestSettings, ZipLimits
+from bimlabel_core.config.site import COMPUTED, is_url, read_site
+from bimlabel_core.dataset.writer import DatasetSettings
+from bimlabel_core.files.atomic_files import write_bytes_atomically
+from bimlabel_core.fourd.schedule_cache import schedule_table
+from bimlabel_core.labels.batch_summary import is_labelled_batch
+from bimlabel_core.labels.label_job import LabelJob
+from bimlabel_core.runs.preflight import check_site_inputs
+from bimlabel_core.runs.run_lock import output_lock
+from bimlabel_core.storage.fetch import input_copy_path, is_fetched
 from flows.plain_parameters import plain_parameter_flow
 from flows.task_runners import DASK_WORKERS, THREAD_WORKERS, task_runner_for
 from tasks.fetch import fetch_photos, list_photos, local_input
@@ -136,7 +136,7 @@ def label_site(site_file: str, out: str = "out", dates: list[str] | None = None,
     batches run (flows.task_runners): threads in this process, or a Dask cluster (the scheduler at
     dask_address, else a temporary local one of dask_workers processes for the whole run).
 
-    One run at a time writes OUT/<name> (bimlabel_core.run_lock): wait_for_lock, wait for a run that
+    One run at a time writes OUT/<name> (bimlabel_core.runs.run_lock): wait_for_lock, wait for a run that
     holds it, else fail at once naming it. preflight: parse every local input first, before anything
     is written (the command line has done it already when it passes False)."""
     site = read_site(site_file)
@@ -158,7 +158,7 @@ def label_site(site_file: str, out: str = "out", dates: list[str] | None = None,
 
 
 def _name_remote_inputs(message: str, site, cache: Path) -> str:
-    """`message` with each copy of a remote input (bimlabel_core.fetch.input_copy_path) replaced by its URL."""
+    """`message` with each copy of a remote input (bimlabel_core.storage.fetch.input_copy_path) replaced by its URL."""
     import re
 
     locations = [*site.ifc, site.schedule, site.categories]

@@ -22,7 +22,7 @@ import sqlite3
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
-from bimlabel_core.atomic_files import write_bytes_atomically
+from bimlabel_core.files.atomic_files import write_bytes_atomically
 
 NOTE = "bimlabel-database.json"
 SKIP_START_WORK = {

@@ -77,7 +77,7 @@ def _use_the_wait(temporary) -> None:
 
 
 def _start_numba() -> None:
-    from bimlabel_core.numba_start import start_numba  # imports numba: only once the wait is sure
+    from bimlabel_core.runtime.numba_start import start_numba  # imports numba: only once the wait is sure
 
     start_numba()
 
@@ -88,7 +88,7 @@ def _plain_http_ca_bundle() -> Path:
     its whole CA bundle (certifi's 140 certificates, about 30 ms a client, 4 clients in a short run)."""
     import certifi
 
-    from bimlabel_core.atomic_files import write_bytes_atomically
+    from bimlabel_core.files.atomic_files import write_bytes_atomically
     from flows.local_database import make_prefect_home
 
     path = make_prefect_home() / "bimlabel-plain-http-ca.pem"
@@ -103,9 +103,9 @@ def dry_run(site, dates: list[str] | None) -> str:
     """What a run would read, without Prefect and without rendering, once the pre-flight
     (check_site_inputs with `out`) has parsed every input: each reconstruction's posed photos and
     whether they are present. ValueError for a problem."""
-    from bimlabel_core.fetch import list_images, storage_options_for
-    from bimlabel_core.poses import load_reconstruction
-    from bimlabel_core.site import is_url
+    from bimlabel_core.cameras.poses import load_reconstruction
+    from bimlabel_core.config.site import is_url
+    from bimlabel_core.storage.fetch import list_images, storage_options_for
 
     lines = [f"site {site.name}: {len(site.ifc)} IFC file(s)"]  # parsed by the pre-flight before this
     for obs in site.observations_for(dates):
@@ -126,10 +126,10 @@ def dry_run(site, dates: list[str] | None) -> str:
 
 def check_site_inputs(site_file: Path, dates: list[str] | None, backend: str | None, out: Path | None = None):
     """The site file, validated, with every local input it names present and, with `out` given, parsed
-    (bimlabel_core.preflight, against the caches under OUT/<name>); ValueError (exit 2, nothing
+    (bimlabel_core.runs.preflight, against the caches under OUT/<name>); ValueError (exit 2, nothing
     written) naming the file and the problem otherwise."""
+    from bimlabel_core.config.site import is_url, read_site
     from bimlabel_core.render import BACKENDS
-    from bimlabel_core.site import is_url, read_site
 
     site = read_site(site_file)
     if backend is not None and backend not in BACKENDS:
@@ -147,7 +147,7 @@ def check_site_inputs(site_file: Path, dates: list[str] | None, backend: str | N
             raise ValueError(f"{site.path}: {key}: {location} does not exist")
     if out is not None:  # remote photo folders are listed there: a wrong password or an unreachable NAS
         # ends in one line, before any output
-        from bimlabel_core.preflight import check_site_inputs as parse_site_inputs
+        from bimlabel_core.runs.preflight import check_site_inputs as parse_site_inputs
 
         parse_site_inputs(site, dates, Path(out) / site.name)
     return site

@@ -35,7 +35,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import BinaryIO, Literal
 
-from bimlabel_core.atomic_files import write_file_atomically
+from bimlabel_core.files.atomic_files import write_file_atomically
 from flows import local_database
 
 DEFAULT_PORT = 4200

@@ -24,7 +24,7 @@ from contextlib import AbstractContextManager, contextmanager, nullcontext
 from typing import TYPE_CHECKING
 from urllib.parse import urlparse
 
-from bimlabel_core.malloc_heap import ARENAS
+from bimlabel_core.runtime.malloc_heap import ARENAS
 
 if TYPE_CHECKING:
     from prefect.task_runners import TaskRunner

@@ -1,4 +1,4 @@
-"""Fetch photos and inputs from local folders, SMB, SFTP or S3 (thin wrappers over bimlabel_core.fetch)."""
+"""Fetch photos and inputs from local folders, SMB, SFTP or S3 (thin wrappers over bimlabel_core.storage.fetch)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from pathlib import Path
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from bimlabel_core import fetch
-from bimlabel_core.site import Site, is_url
+from bimlabel_core.config.site import Site, is_url
+from bimlabel_core.storage import fetch
 
 
 def _transient_failure(task, task_run, state) -> bool:

@@ -7,8 +7,8 @@ from pathlib import Path
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from bimlabel_core.cache import load_model, model_cache_folder
-from bimlabel_core.ifc_model import IngestSettings
+from bimlabel_core.bim.ifc_model import IngestSettings
+from bimlabel_core.bim.model_cache import load_model, model_cache_folder
 
 
 @task(cache_policy=NO_CACHE, task_run_name="load-model")

@@ -1,11 +1,11 @@
-"""Poses of an observation in the BIM frame (thin wrapper over bimlabel_core.pose_registration)."""
+"""Poses of an observation in the BIM frame (thin wrapper over bimlabel_core.cameras.pose_registration)."""
 
 from __future__ import annotations
 
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from bimlabel_core.pose_registration import observation_cameras as register_observation
+from bimlabel_core.cameras.pose_registration import observation_cameras as register_observation
 
 
 @task(cache_policy=NO_CACHE, task_run_name="poses-{date}")

@@ -1,4 +1,4 @@
-"""Render and label one batch of photos (thin wrapper over bimlabel_core.label_batch)."""
+"""Render and label one batch of photos (thin wrapper over bimlabel_core.labels.label_batch)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from pathlib import Path
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from bimlabel_core.batch_summary import is_labelled_batch, read_batch_summary, summarise_records
-from bimlabel_core.label_job import LabelJob
+from bimlabel_core.labels.batch_summary import is_labelled_batch, read_batch_summary, summarise_records
+from bimlabel_core.labels.label_job import LabelJob
 
 
 @task(cache_policy=NO_CACHE, task_run_name="label-{batch_name}")
@@ -24,7 +24,7 @@ def label_batch(job: LabelJob, batches_dir: str, batch_name: str, fetched: dict 
     if cached:
         summary = read_batch_summary(folder)
     else:
-        from bimlabel_core.label_batch import run_label_job  # numba, OpenCV: not needed for a cached batch
+        from bimlabel_core.labels.label_batch import run_label_job  # numba, OpenCV: not needed for a cached batch
 
         summary = summarise_records(run_label_job(job, folder))  # what it wrote, not read back
     result = batch_result(folder, summary, cached, failed_fetch)
@@ -44,13 +44,13 @@ def cached_batches(folders: list[str], observation: str) -> list[dict]:
 
 
 def release_labelling_memory() -> None:
-    """What this process keeps between photo batches (bimlabel_core.label_batch.release_photo_memory),
+    """What this process keeps between photo batches (bimlabel_core.labels.label_batch.release_photo_memory),
     when it labelled any: called after the last batch, so that writing the dataset does not come on
     top of it. A run that labelled nothing here (a rerun, Dask workers) never loads the labelling code."""
     import sys
 
-    if "bimlabel_core.label_batch" in sys.modules:
-        sys.modules["bimlabel_core.label_batch"].release_photo_memory()
+    if "bimlabel_core.labels.label_batch" in sys.modules:
+        sys.modules["bimlabel_core.labels.label_batch"].release_photo_memory()
 
 
 def batch_result(folder: Path, summary: dict, cached: bool, failed_fetch: dict[str, str] | None = None) -> dict:

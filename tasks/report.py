@@ -8,17 +8,17 @@ from pathlib import Path
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from bimlabel_core.atomic_files import write_bytes_atomically
-from bimlabel_core.run_report import report_markdown
+from bimlabel_core.files.atomic_files import write_bytes_atomically
+from bimlabel_core.reports.run_report import report_markdown
 
 
 @task(cache_policy=NO_CACHE, task_run_name="visibility")
 def write_visibility(model_folder: str, manifests: list[dict], site_out: str) -> list[dict]:
     """Per observation, in how many photos each built element is visible, and whether it was detected
     (the paper's Figure 9): report/visibility/ as Parquet, CSV, markdown and a bar chart."""
-    from bimlabel_core.cache import read_cached_model
-    from bimlabel_core.parquet_tables import read_parquet
-    from bimlabel_core.visibility_report import (
+    from bimlabel_core.bim.model_cache import read_cached_model
+    from bimlabel_core.files.parquet_tables import read_parquet
+    from bimlabel_core.reports.visibility_report import (
         observation_visibility,
         write_visibility_report,
         write_visibility_summary,
@@ -45,8 +45,8 @@ def write_clashes(model_folder: str, manifests: list[dict], site_out: str) -> in
     import csv
     import io
 
-    from bimlabel_core.cache import read_cached_model
-    from bimlabel_core.run_report import clash_rows, clashes_markdown
+    from bimlabel_core.bim.model_cache import read_cached_model
+    from bimlabel_core.reports.run_report import clash_rows, clashes_markdown
 
     model = read_cached_model(Path(model_folder))
     rows = clash_rows(manifests, model.column("global_id"), model.column("source_file"))

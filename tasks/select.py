@@ -8,17 +8,17 @@ import pyarrow.parquet as pq
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from bimlabel_core.as_built import read_as_built_csv
-from bimlabel_core.atomic_files import write_file_atomically
-from bimlabel_core.cache import read_cached_model
-from bimlabel_core.schedule import element_states, read_schedule_table
+from bimlabel_core.bim.model_cache import read_cached_model
+from bimlabel_core.files.atomic_files import write_file_atomically
+from bimlabel_core.fourd.as_built import read_as_built_csv
+from bimlabel_core.fourd.schedule import element_states, read_schedule_table
 
 
 @task(cache_policy=NO_CACHE, task_run_name="as-built-{date}")
 def computed_as_built(model_folder: str, reconstruction: str, spec, base_dir: str, ifc_path: str, folder: str,
                       date: str) -> str:
     """as_built = "computed": detected / built / not_built from the reconstruction's points."""
-    from bimlabel_core.as_built import detect_for_observation
+    from bimlabel_core.fourd.detection import detect_for_observation
 
     model = read_cached_model(Path(model_folder))
     path = detect_for_observation(model, reconstruction, spec, base_dir, ifc_path,

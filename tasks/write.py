@@ -1,4 +1,4 @@
-"""Write the site's dataset from its observations (thin wrapper over bimlabel_core.dataset_writer)."""
+"""Write the site's dataset from its observations (thin wrapper over bimlabel_core.dataset.writer)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from bimlabel_core.dataset_writer import DatasetSettings, write_dataset
+from bimlabel_core.dataset.writer import DatasetSettings, write_dataset
 
 
 @task(cache_policy=NO_CACHE, task_run_name="write-dataset")

@@ -32,8 +32,8 @@ def schependomlaan_files(shared_data) -> list[Path]:
 @pytest.fixture(scope="session")
 def schependomlaan_model(schependomlaan_files):
     """The 13 Schependomlaan files as one federated model (through the model cache)."""
-    from bimlabel_core.cache import load_model
-    from bimlabel_core.ifc_model import IngestSettings
+    from bimlabel_core.bim.ifc_model import IngestSettings
+    from bimlabel_core.bim.model_cache import load_model
 
     return load_model(schependomlaan_files, IngestSettings(), MODEL_CACHE)
 
@@ -41,8 +41,8 @@ def schependomlaan_model(schependomlaan_files):
 @pytest.fixture(scope="session")
 def tekla_model(shared_data):
     """ifc/samples/tekla_mini_project.ifc (through the model cache)."""
-    from bimlabel_core.cache import load_model
-    from bimlabel_core.ifc_model import IngestSettings
+    from bimlabel_core.bim.ifc_model import IngestSettings
+    from bimlabel_core.bim.model_cache import load_model
 
     return load_model([shared_data / "ifc" / "samples" / "tekla_mini_project.ifc"], IngestSettings(), MODEL_CACHE)
 

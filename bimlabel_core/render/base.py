@@ -16,9 +16,9 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 
-from bimlabel_core.camera_models import Camera, unsupported_for_rendering
+from bimlabel_core.cameras.camera_models import Camera, unsupported_for_rendering
 from bimlabel_core.render import BACKENDS
-from bimlabel_core.scratch_buffers import ScratchBuffers
+from bimlabel_core.runtime.scratch_buffers import ScratchBuffers
 
 NEAR_M = 1e-4
 """Surfaces closer to the camera centre than this (z, metres) are not drawn."""
@@ -179,7 +179,7 @@ def visible_counts(element_index: npt.NDArray[np.int32]) -> dict[int, int]:
 def _histogram(values):
     import numba
 
-    from bimlabel_core.kernel_threads import two_way_kernel
+    from bimlabel_core.runtime.kernel_threads import two_way_kernel
 
     global _HISTOGRAM
     if _HISTOGRAM is None:

@@ -18,8 +18,7 @@ import numba
 import numpy as np
 import numpy.typing as npt
 
-from bimlabel_core.camera_models import Camera, cam_from_img, pixel_grid_rays
-from bimlabel_core.kernel_threads import two_way_kernel
+from bimlabel_core.cameras.camera_models import Camera, cam_from_img, pixel_grid_rays
 from bimlabel_core.render.base import (
     DEFAULT_AMODAL_MARGIN,
     NEAR_M,
@@ -30,7 +29,8 @@ from bimlabel_core.render.base import (
     pose_matrix,
 )
 from bimlabel_core.render.camera_cache import CameraCache
-from bimlabel_core.scratch_buffers import ScratchBuffers
+from bimlabel_core.runtime.kernel_threads import two_way_kernel
+from bimlabel_core.runtime.scratch_buffers import ScratchBuffers
 
 TILE = 8
 BOX_MARGIN_M = 0.01

@@ -23,7 +23,7 @@ import moderngl  # imported with the module, so that get_renderer reports it mis
 import numpy as np
 import numpy.typing as npt
 
-from bimlabel_core.camera_models import Camera, pixel_grid_rays
+from bimlabel_core.cameras.camera_models import Camera, pixel_grid_rays
 from bimlabel_core.render.base import (
     DEFAULT_AMODAL_MARGIN,
     NEAR_M,

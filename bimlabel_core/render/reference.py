@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from bimlabel_core.camera_models import Camera, cam_from_img
+from bimlabel_core.cameras.camera_models import Camera, cam_from_img
 from bimlabel_core.render.base import (
     DEFAULT_AMODAL_MARGIN,
     NEAR_M,

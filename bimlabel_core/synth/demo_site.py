@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bimlabel_core.camera_models import Camera
-from bimlabel_core.ifc_model import read_models
-from bimlabel_core.schedule import element_states, read_schedule_csv
+from bimlabel_core.bim.ifc_model import read_models
+from bimlabel_core.cameras.camera_models import Camera
+from bimlabel_core.fourd.schedule import element_states, read_schedule_csv
 from bimlabel_core.synth.ifc_builder import ModelBuilder, frame_building
 from bimlabel_core.synth.photos import PhotoRenderer
 from bimlabel_core.synth.trajectory import camera_centre, orbit
@@ -92,7 +92,7 @@ def make_demo_site(folder: str | Path, settings: DemoSettings = DemoSettings(), 
 
 
 def _subset(model, keep: np.ndarray):
-    from bimlabel_core.ifc_model import BimModel
+    from bimlabel_core.bim.ifc_model import BimModel
 
     faces = keep[model.face_element]
     return BimModel(model.elements, model.vertices_m, model.faces[faces], model.face_element[faces],

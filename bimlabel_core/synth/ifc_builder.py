@@ -11,7 +11,7 @@ from typing import Literal
 
 import numpy as np
 
-from bimlabel_core.atomic_files import write_file_atomically
+from bimlabel_core.files.atomic_files import write_file_atomically
 
 
 @dataclass

@@ -10,8 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from bimlabel_core.atomic_files import write_bytes_atomically
-from bimlabel_core.camera_models import Camera, pixel_grid_rays
+from bimlabel_core.cameras.camera_models import Camera, pixel_grid_rays
+from bimlabel_core.files.atomic_files import write_bytes_atomically
 from bimlabel_core.render.base import Scene, pose_matrix
 from bimlabel_core.render.numba_zbuffer import NumbaRenderer
 from bimlabel_core.synth.texture import OCTAVES_M, solid_noise

@@ -6,7 +6,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from bimlabel_core.camera_models import Camera
+from bimlabel_core.cameras.camera_models import Camera
 
 
 @dataclass(frozen=True)

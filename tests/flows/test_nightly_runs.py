@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from bimlabel_core.atomic_files import temporary_name
+from bimlabel_core.files.atomic_files import temporary_name
 from tests.flows.test_label_site import bimlabel, tree_digest
 
 BROKEN_IFC = ("ISO-10303-21;\nHEADER;\nFILE_DESCRIPTION((''),'2;1');\nFILE_NAME('x','',(''),(''),'','','');\n"
@@ -154,7 +154,7 @@ def test_two_runs_at_once_into_one_output_each_leave_the_clean_dataset(clean_run
 
 
 def test_a_run_that_may_not_wait_names_the_run_holding_the_output(truth_site, tmp_path):
-    from bimlabel_core.run_lock import output_lock
+    from bimlabel_core.runs.run_lock import output_lock
 
     out = tmp_path / "out"
     with output_lock(out / "demo_truth"):

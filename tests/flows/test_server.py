@@ -168,7 +168,7 @@ class _Server:
 def test_the_wait_for_a_starting_server_loads_what_the_first_tasks_need():
     """While the temporary server starts, the run loads numba's registries and the IFC and COLMAP
     readers, and stops as soon as the server answers."""
-    from bimlabel_core import numba_start
+    from bimlabel_core.runtime import numba_start
     from flows.runtime import FIRST_TASKS_MODULES, _use_the_wait
 
     up = _Server(down=0)

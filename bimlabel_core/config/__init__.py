@@ -1,0 +1,1 @@
+"""The site file as typed, validated, frozen settings."""

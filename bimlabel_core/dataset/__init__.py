@@ -1,0 +1,1 @@
+"""The dataset of a site: train/val/test splits, photo placement, the COCO files and their summary."""

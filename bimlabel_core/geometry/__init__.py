@@ -1,0 +1,1 @@
+"""Frames and transforms shared by every stage: similarities between SfM and BIM frames."""

@@ -1,0 +1,1 @@
+"""Labels of a batch of photos: element labels (RLE, boxes, polygons, hulls), label PNGs, COCO records."""

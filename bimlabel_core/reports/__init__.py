@@ -1,0 +1,1 @@
+"""What a run reports: labels per observation and category, visibility, failures."""

@@ -1,0 +1,1 @@
+"""What a labelling process runs on: kernel threads, malloc arenas, numba start, scratch memory."""

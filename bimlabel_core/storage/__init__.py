@@ -1,0 +1,1 @@
+"""Photos and inputs from local folders, SMB, SFTP and S3 (fsspec): listing, fetching, revalidating."""

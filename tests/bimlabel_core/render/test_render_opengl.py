@@ -1,0 +1,206 @@
+"""The `opengl` backend (moderngl on a real EGL context) against the reference and the numba backend.
+
+Skipped only when no EGL context can be created, and then failed instead when CI is set.
+"""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from bimlabel_core.bim.ifc_model import read_models
+from bimlabel_core.cameras.camera_models import Camera, pixel_grid_rays
+from bimlabel_core.render.base import Scene, get_renderer
+from bimlabel_core.render.gl_layout import render_layout
+from bimlabel_core.synth.ifc_builder import ModelBuilder
+from bimlabel_core.synth.trajectory import look_at
+from tests.bimlabel_core.render.render_cases import (
+    CAMERAS,
+    WIDE_FISHEYE,
+    agreement,
+    check_camera_plane_case,
+    site_poses,
+    site_views,
+)
+
+SILHOUETTE_TOLERANCE = (0.01, 3)
+"""Undistorted camera: |opengl - numba| <= 1% of the count + 3 px per element (GL's fill rule and float32
+projection against the numba backend's exact edge test on pixel centres)."""
+
+
+@pytest.fixture(scope="module")
+def opengl():
+    """The backend's module once an EGL context exists."""
+    try:
+        from bimlabel_core.render import gl_programs
+
+        gl_programs.shared_context()
+    except (ValueError, ImportError) as exc:
+        if os.environ.get("CI"):
+            pytest.fail(f"CI is set but the opengl backend cannot start: {exc}")
+        pytest.skip(f"no OpenGL EGL context here: {exc}")
+    from bimlabel_core.render import opengl as module
+
+    return module
+
+
+def views_with_wide_fisheye(model):
+    """The 22 site views plus the wide fisheye at an outside and an inside pose."""
+    poses = site_poses(model)
+    return site_views(model) + [(WIDE_FISHEYE, poses[k]) for k in (7, 19)]
+
+
+def test_opengl_agrees_with_reference_on_schependomlaan(opengl, schependomlaan_model):
+    model = schependomlaan_model
+    result = agreement(model, views_with_wide_fisheye(model), opengl.OpenGLRenderer(Scene.from_model(model)))
+    assert result.worst_pixels >= 0.998 and result.worst_iou >= 0.99, result.by_model
+
+
+def test_opengl_agrees_with_reference_on_tekla(opengl, tekla_model):
+    model = tekla_model
+    result = agreement(model, views_with_wide_fisheye(model), opengl.OpenGLRenderer(Scene.from_model(model)))
+    assert result.worst_pixels >= 0.998 and result.worst_iou >= 0.99, result.by_model
+
+
+def test_depth_is_the_camera_z_of_the_reference_where_the_element_agrees(opengl, tekla_model):
+    scene = Scene.from_model(tekla_model)
+    gl, reference = opengl.OpenGLRenderer(scene), get_renderer("reference", scene)
+    for camera, pose in site_views(tekla_model)[1:3]:
+        a, b = gl.render(camera, pose), reference.render(camera, pose)
+        same = (a.element_index == b.element_index) & (b.element_index >= 0)
+        close = np.abs(a.depth_m[same] - b.depth_m[same]) <= 1e-4 + 1e-4 * b.depth_m[same]
+        assert close.mean() >= 0.998  # elsewhere another face of the same element, thinner than a texel
+        np.testing.assert_allclose(a.depth_m[same], b.depth_m[same], rtol=0.05)
+        assert np.isinf(a.depth_m[a.element_index < 0]).all()
+        assert a.element_index.dtype == np.int32 and a.depth_m.dtype == np.float32
+        assert a.element_index.shape == (camera.height, camera.width)
+
+
+def coincident_walls(tmp_path):
+    """Two walls modelled at the same place (as in federated models) and a column in front."""
+    builder = ModelBuilder.new()
+    builder.box("IfcWall", "first", (-3.0, 0.0, 0.0), (6.0, 0.2, 3.0))
+    builder.box("IfcWall", "second", (-3.0, 0.0, 0.0), (6.0, 0.2, 3.0))
+    builder.box("IfcColumn", "column", (-0.2, -2.0, 0.0), (0.4, 0.4, 3.0))
+    return read_models([builder.write(tmp_path / "twice.ifc")])
+
+
+@pytest.mark.parametrize("prefer", ["first", "second"])
+def test_coincident_walls_go_to_the_lower_priority_as_in_the_reference(opengl, tmp_path, prefer):
+    model = coincident_walls(tmp_path)
+    names = model.column("name")
+    priority = np.arange(model.num_elements, dtype=np.int32)
+    priority[names.index(prefer)] = -1
+    scene = Scene.from_model(model, priority=priority)
+    gl, reference = opengl.OpenGLRenderer(scene), get_renderer("reference", scene)
+    pose = look_at([1.0, -8.0, 1.6], [0.0, 0.0, 1.4])
+    for camera in CAMERAS:
+        a, b = gl.render(camera, pose), reference.render(camera, pose)
+        assert (a.element_index == b.element_index).mean() >= 0.999, camera.model
+        other = names.index("second" if prefer == "first" else "first")
+        assert a.visible_px[names.index(prefer)] > 5_000 and other not in a.visible_px, camera.model
+
+
+def test_triangles_crossing_the_camera_plane_and_behind_it(opengl, tmp_path):
+    check_camera_plane_case(tmp_path, opengl.OpenGLRenderer, CAMERAS + [WIDE_FISHEYE])
+
+
+def test_a_column_behind_a_wall_is_hidden_and_its_silhouette_counts_what_shows(opengl, tmp_path):
+    camera, pose = CAMERAS[0], look_at([0.0, -8.0, 1.5], [0.0, 0.0, 1.5])
+    for wall_y, hidden in ((-2.0, True), (20.0, False)):
+        builder = ModelBuilder.new()
+        builder.box("IfcColumn", "column", (-0.2, -0.2, 0.0), (0.4, 0.4, 3.0))
+        builder.box("IfcWall", "wall", (-3.0, wall_y, 0.0), (6.0, 0.2, 3.5))
+        model = read_models([builder.write(tmp_path / f"scene{wall_y}.ifc")])
+        column = model.column("name").index("column")
+        renderer = opengl.OpenGLRenderer(Scene.from_model(model))
+        shown = renderer.render(camera, pose).visible_px.get(column, 0)
+        full = renderer.full_silhouette_px(camera, pose, [column])[column]
+        assert (shown == 0) if hidden else (shown > 1000 and full == shown)
+
+
+def test_full_silhouettes_match_the_numba_backend(opengl, tekla_model):
+    scene = Scene.from_model(tekla_model)
+    gl, numba = opengl.OpenGLRenderer(scene), get_renderer("numba", scene)
+    for camera, pose in site_views(tekla_model)[:4]:  # undistorted (drawn with GL) and distorted cameras
+        visible = sorted(numba.render(camera, pose).visible_px)
+        a = gl.full_silhouette_px(camera, pose, visible + [10**6])
+        b = numba.full_silhouette_px(camera, pose, visible + [10**6])
+        assert a[10**6] == 0
+        if camera.is_pinhole:
+            relative, pixels = SILHOUETTE_TOLERANCE
+            for element in visible:
+                assert abs(a[element] - b[element]) <= relative * b[element] + pixels, element
+        else:
+            assert a == b
+
+
+def test_small_tiles_give_the_same_buffers_and_counts(opengl, tmp_path):
+    builder = ModelBuilder.new()
+    for k in range(5):
+        builder.box("IfcColumn", f"column{k}", (-4.0 + 2 * k, -0.2 * k, 0.0), (0.4, 0.4, 3.0))
+    builder.box("IfcWall", "wall", (-6.0, 3.0, 0.0), (12.0, 0.2, 3.5))
+    scene = Scene.from_model(read_models([builder.write(tmp_path / "row.ifc")]))
+    whole, tiled = opengl.OpenGLRenderer(scene), opengl.OpenGLRenderer(scene, max_tile_px=200)
+    pose = look_at([0.5, -9.0, 1.6], [0.0, 0.0, 1.4])
+    for camera in CAMERAS[:2] + CAMERAS[3:4]:  # undistorted, OPENCV, fisheye
+        assert len(tiled._render_layout(camera)[1].tiles) >= 4
+        a, b = whole.render(camera, pose), tiled.render(camera, pose)
+        assert (a.element_index == b.element_index).mean() >= 0.9995, camera.model
+    camera = CAMERAS[0]  # undistorted: its 1440 x 1080 canvas is drawn in 200 x 200 tiles
+    visible = sorted(whole.render(camera, pose).visible_px)
+    a, b = whole.full_silhouette_px(camera, pose, visible), tiled.full_silhouette_px(camera, pose, visible)
+    for element in visible:
+        assert abs(a[element] - b[element]) <= 2, element
+
+
+def test_a_large_image_is_cut_into_tiles_that_resolve_every_pixel_once():
+    camera = Camera("OPENCV", 1368, 912, np.array([1000.0, 1000.0, 684.0, 456.0, -0.1, 0.02, 0, 0]))
+    rays = pixel_grid_rays(camera, (0, 0), np.float32)
+    layout = render_layout(rays, supersample=1.5, max_tile=512, guard=2)
+    assert all(t.width <= 512 and t.height <= 512 for t in layout.tiles) and len(layout.tiles) >= 12
+    pixels = np.concatenate(layout.pixels)
+    assert len(pixels) == camera.width * camera.height and len(np.unique(pixels)) == len(pixels)
+
+
+def test_each_camera_is_laid_out_once(opengl, tekla_model, monkeypatch):
+    calls = []
+    monkeypatch.setattr(opengl, "render_layout", lambda *a, **k: calls.append(1) or render_layout(*a, **k))
+    renderer = opengl.OpenGLRenderer(Scene.from_model(tekla_model))
+    views = site_views(tekla_model)
+    for camera, pose in views[:3] + views[5:8]:  # three cameras, two photos each
+        renderer.render(camera, pose)
+    assert len(calls) == 3
+
+
+def test_no_egl_context_is_a_one_line_value_error(opengl, monkeypatch):
+    from bimlabel_core.render import gl_programs
+
+    def no_display(**_):
+        raise RuntimeError("eglInitialize failed\n(0x3001)")
+
+    monkeypatch.setitem(gl_programs._STATE, "pid", None)
+    monkeypatch.setitem(gl_programs._STATE, "ctx", None)
+    monkeypatch.setattr(gl_programs.moderngl, "create_standalone_context", no_display)
+    with pytest.raises(ValueError, match="backend 'opengl' has no OpenGL 4.3 EGL context: eglInitialize") as info:
+        get_renderer("opengl", Scene(np.zeros((3, 3), np.float32), np.array([[0, 1, 2]], np.int32),
+                                     np.array([0], np.int32)))
+    assert "\n" not in str(info.value)
+
+
+def test_without_moderngl_the_backend_is_a_value_error():
+    code = ("import sys; sys.modules['moderngl'] = None; import numpy as np; "
+            "from bimlabel_core.render.base import Scene, get_renderer\n"
+            "try:\n    get_renderer('opengl', Scene(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), "
+            "np.zeros(0, np.int32)))\nexcept ValueError as exc:\n    print(exc)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "renderer backend 'opengl' needs a package that is missing" in out.stdout
+
+
+def test_the_backend_is_imported_only_when_chosen():
+    code = ("import sys, bimlabel_core.render.base; "
+            "print('moderngl' in sys.modules, 'bimlabel_core.render.opengl' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]
