@@ -1,15 +1,16 @@
 # Two set-up commands for a new user: `make demo` and `make test` (both create .venv when missing).
+# They install the pinned, tested versions of constraints.txt; `make constraints` re-resolves them.
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 OUT    ?= out
 
-.PHONY: demo test bench lint clean
+.PHONY: demo test bench lint clean constraints
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
 	@touch $@
 
 demo: $(VENV)/.installed
@@ -24,6 +25,15 @@ bench: $(VENV)/.installed
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .
+
+# pyproject.toml's ranges resolved afresh in a scratch venv, written below constraints.txt's header
+constraints:
+	@set -e; scratch=$$(mktemp -d); trap 'rm -rf "$$scratch"' EXIT; \
+	$(PYTHON) -m venv "$$scratch"; \
+	"$$scratch/bin/python" -m pip install -q --upgrade pip; \
+	"$$scratch/bin/python" -m pip install -q -e '.[dev]'; \
+	{ sed -n '/^#/p' constraints.txt; "$$scratch/bin/python" -m pip freeze --exclude-editable; } > constraints.txt.new; \
+	mv constraints.txt.new constraints.txt
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache

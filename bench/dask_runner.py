@@ -5,7 +5,7 @@ Workload: the demo site, 2 dates x 32 photos of 1280 x 960 (2 x 16 with quick), 
 `--runner threads` and once with `--runner dask` (a temporary LocalCluster of 2 worker processes).
 Figures: wall time of the whole command per runner (median of `repeat`), dask / threads, and what one
 fresh process pays before its first photo, which each Dask worker pays once per run: importing the
-labeller, building the renderer of an observation (label_batch keeps it per process, so a worker builds
+labeller, building the renderer of an observation (a process's LabellingState keeps it, so a worker builds
 it once per observation, not per batch), the first render (numba loads its cached kernels and the
 camera's ray grid and tile pyramid are built) and a second render of the same photo; for the demo
 model and for a 100k-triangle frame (bench.render.frame_scene) at the same image size.
@@ -32,16 +32,18 @@ import json, sys, time
 start = time.perf_counter()
 import numpy as np
 import pyarrow.parquet as pq
-from bimlabel_core.labels.label_batch import LabelJob, _model, _renderer
+from bimlabel_core.labels.label_batch import LabelJob
+from bimlabel_core.labels.labelling_state import LabellingState
 from bimlabel_core.cameras.poses import read_camera_table
 imported = time.perf_counter()
 model_folder, states, cameras = sys.argv[1:4]
 job = LabelJob(model_folder=model_folder, states_path=states, cameras_path=cameras, image_names=(),
                images_dir="", observation_date="", site="", categories=())
-model = _model(model_folder)
+state = LabellingState()
+model = state.model(model_folder)
 exists = np.asarray(pq.read_table(states).column("exists").to_numpy(zero_copy_only=False), bool)
 loaded = time.perf_counter()
-renderer = _renderer(job, model, exists)
+renderer = state.renderer(job, model, exists)
 built = time.perf_counter()
 pose = read_camera_table(cameras)[0]
 renderer.render(pose.camera, pose.cam_from_world)

@@ -377,21 +377,23 @@ def _utc(text: str) -> float:
 
 def _label_job(site_out: Path, names: list[str], overlays: int = 0):
     from bimlabel_core.bim.categories import CategoryConfig
-    from bimlabel_core.labels.label_batch import LabelJob
+    from bimlabel_core.labels.label_job import LabelJob, camera_rows_by_name
 
     cache = site_out / "cache"
     folder = cache / "observations" / OBSERVATION_DATE
+    rows = camera_rows_by_name(folder / "cameras.parquet")
     return LabelJob(model_folder=str(next((cache / "models").glob("bim-*"))),
                     states_path=str(folder / "states.parquet"), cameras_path=str(folder / "cameras.parquet"),
                     image_names=tuple(names), images_dir=str(cache / "images" / OBSERVATION_DATE),
                     observation_date=OBSERVATION_DATE, site=SITE_NAME, categories=CategoryConfig().categories,
-                    overlay_names=tuple(names[:overlays]))
+                    overlay_names=tuple(names[:overlays]), camera_rows=tuple(rows[name] for name in names))
 
 
 def _run_job(site_out: Path, names: list[str], out: Path, overlays: int = 0) -> dict:
     from bimlabel_core.labels.label_batch import run_label_job
+    from bimlabel_core.labels.labelling_state import LabellingState
 
-    return run_label_job(_label_job(site_out, names, overlays), out)
+    return run_label_job(_label_job(site_out, names, overlays), out, LabellingState())
 
 
 def profile_label_batch(site_out: Path, names: list[str]) -> dict:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import atexit
 import json
 import sys
 from pathlib import Path
@@ -15,6 +14,7 @@ EXIT_INTERRUPTED = 130
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from bimlabel_core.config.site import RENDER_BACKENDS, RenderSettings, SplitSettings
     from flows.task_runners import DASK_WORKERS, RUNNERS
 
     parser = argparse.ArgumentParser(
@@ -28,10 +28,13 @@ def build_parser() -> argparse.ArgumentParser:
     label.add_argument("--out", type=Path, default=Path("out"), help="output root (default: ./out)")
     label.add_argument("--date", action="append", default=[], metavar="YYYY-MM-DD",
                        help="only this observation date (repeatable)")
-    label.add_argument("--backend", default=None,
-                       help="renderer: numba (default) or reference; overrides the site file's [render]")
-    label.add_argument("--seed", type=int, default=None, help="seed of the split (default: the site file's, 0)")
-    label.add_argument("--batch-size", type=int, default=None, help="photos per render task (default 16)")
+    label.add_argument("--backend", default=None, metavar="NAME",
+                       help=f"renderer: {', '.join(RENDER_BACKENDS)}; overrides the site file's [render] backend "
+                            f"(default {RenderSettings.backend})")
+    label.add_argument("--seed", type=int, default=None,
+                       help=f"seed of the split (default: the site file's, {SplitSettings.seed})")
+    label.add_argument("--batch-size", type=int, default=None,
+                       help=f"photos per render task (default: the site file's, {RenderSettings.batch_size})")
     label.add_argument("--quiet", action="store_true", help="only warnings and the final summary")
     label.add_argument("--no-wait", action="store_true",
                        help="when another run is writing the same OUT/<name>, exit 2 at once instead of waiting")
@@ -74,11 +77,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     handler = {"inspect": _inspect, "label": _label, "validate": _validate, "demo": _demo,
                "server": _server}[args.command]
-    if argv is None and args.command in ("label", "demo"):
-        from bimlabel_core.runtime.malloc_heap import limit_malloc_arenas
+    process = None
+    if argv is None and args.command in ("label", "demo"):  # this process is the command's
+        from flows import label_process as process
 
-        limit_malloc_arenas()  # before any thread starts, so that they all share two arenas
-        atexit.register(_exit_without_teardown)  # first registered, so it runs after Prefect's exit hooks
+        process.prepare_label_process()
     from flows.run_log import RunLog, one_line
 
     args.run_log = RunLog(args.command)
@@ -96,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bimlabel {args.command}: internal error: {type(exc).__name__}: {one_line(exc)} "
               f"(traceback in {path})", file=sys.stderr)
         code = EXIT_INTERNAL
-    _EXIT_CODE.append(code)
+    if process is not None:
+        process.record_exit_code(code)
     return code
 
 
@@ -107,24 +111,6 @@ def _os_error_line(exc: OSError) -> str:
     if exc.filename is not None and exc.strerror:
         return f"{exc.filename}: {exc.strerror}"
     return one_line(exc)
-
-
-_EXIT_CODE: list[int] = []
-
-
-def _exit_without_teardown() -> None:
-    """The last exit hook of a label run: every other hook (Prefect's event and log flushes, the
-    temporary server's stop) has run, so end the process now instead of letting the interpreter free
-    every module and object it loaded (about half a second after a run)."""
-    if not _EXIT_CODE:
-        return  # an exception is on its way out: leave the exit to Python
-    import logging
-    import os
-
-    logging.shutdown()
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(_EXIT_CODE[-1])
 
 
 def _inspect(args: argparse.Namespace) -> int:

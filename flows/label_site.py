@@ -8,25 +8,22 @@ changed renders nothing and writes byte-identical files.
 
 from __future__ import annotations
 
-import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Literal
 
-from prefect import get_run_logger, task
-from prefect.cache_policies import NO_CACHE
+from prefect import get_run_logger
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from bimlabel_core.bim.categories import CategoryConfig, read_category_config
 from bimlabel_core.bim.ifc_model import IngestSettings, ZipLimits
-from bimlabel_core.config.site import COMPUTED, is_url, read_site
+from bimlabel_core.config.site import COMPUTED, Site, is_url, read_site
 from bimlabel_core.dataset.writer import DatasetSettings
-from bimlabel_core.files.atomic_files import write_bytes_atomically
-from bimlabel_core.fourd.schedule_cache import schedule_table
-from bimlabel_core.labels.batch_summary import is_labelled_batch
-from bimlabel_core.labels.label_job import LabelJob
+from bimlabel_core.runs.observation_batches import ObservationBatches, PhotoBatch, observation_batches
+from bimlabel_core.runs.observation_manifest import observation_folder, read_manifests, write_manifest
 from bimlabel_core.runs.preflight import check_site_inputs
 from bimlabel_core.runs.run_lock import output_lock
-from bimlabel_core.storage.fetch import input_copy_path, is_fetched
+from bimlabel_core.storage.inputs import input_copy_path
 from flows.plain_parameters import plain_parameter_flow
 from flows.task_runners import DASK_WORKERS, THREAD_WORKERS, task_runner_for
 from tasks.fetch import fetch_photos, list_photos, local_input
@@ -34,10 +31,8 @@ from tasks.model import load_model_folder
 from tasks.poses import observation_cameras
 from tasks.render import cached_batches, label_batch, release_labelling_memory
 from tasks.report import write_clashes, write_report, write_visibility
-from tasks.select import computed_as_built, select_elements
+from tasks.select import computed_as_built, select_elements, site_schedule
 from tasks.write import write_site_dataset
-
-OVERLAYS_PER_OBSERVATION = 8
 
 
 def _progress(futures: list, label: str):
@@ -51,14 +46,6 @@ def _progress(futures: list, label: str):
     return tqdm(futures, desc=label, unit="batch", leave=False)
 
 
-@task(cache_policy=NO_CACHE, task_run_name="schedule")
-def site_schedule(schedule_path: str | None, ifc_paths: list[str], model_folder: str, cache_dir: str) -> str | None:
-    """The site's schedule as Parquet in the cache (None: no schedule, everything is due); the model
-    folder's name, a digest of the IFC files, keys a schedule read from their 4D data."""
-    table = schedule_table(schedule_path, ifc_paths, Path(model_folder).name, cache_dir)
-    return None if table is None else str(table)
-
-
 @plain_parameter_flow(name="label-observation", flow_run_name="{site_name}-{date}",
                       task_runner=ThreadPoolTaskRunner(max_workers=THREAD_WORKERS))
 def label_observation(site_file: str, site_name: str, date: str, model_folder: str, categories: tuple[str, ...],
@@ -69,61 +56,31 @@ def label_observation(site_file: str, site_name: str, date: str, model_folder: s
     site = read_site(site_file)
     (observation,) = site.observations_for([date])
     cache = Path(site_out) / "cache"
-    folder = cache / "observations" / date
+    folder = str(observation_folder(cache, date))
     reconstruction = local_input(observation.reconstruction, site, cache, f"{date}-reconstruction")
-    cameras = observation_cameras(reconstruction, observation.registration.to_spec(), str(site.base_dir),
-                                  ifc_paths[0], str(folder), date)
+    cameras = observation_cameras(reconstruction, observation.registration, ifc_paths[0], folder, date)
     if observation.as_built == COMPUTED:
-        as_built = computed_as_built(model_folder, reconstruction, observation.registration.to_spec(),
-                                     str(site.base_dir), ifc_paths[0], str(folder), date)
+        as_built = computed_as_built(model_folder, reconstruction, observation.registration, ifc_paths[0], folder, date)
+    elif observation.as_built:
+        as_built = local_input(observation.as_built, site, cache, f"{date}-as_built.csv")
     else:
-        as_built = local_input(observation.as_built, site, cache, f"{date}-as_built.csv") \
-            if observation.as_built else None
-    states = select_elements(model_folder, schedule, as_built, date, str(folder))
-    listed = {f.name: f for f in list_photos(observation.images, site)}
-    posed = cameras["images"]
-    missing = [[name, "photo missing on the image source"] for name in posed if name not in listed]
-    names = [name for name in posed if name in listed]
-    remote = is_url(observation.images)
-    images_dir = str(cache / "images" / date) if remote else observation.images
-    step = max(1, len(names) // OVERLAYS_PER_OBSERVATION)
-    overlays = set(names[::step][:OVERLAYS_PER_OBSERVATION])
-    batches_dir = cache / "batches"
-    slots = []  # per batch, in order: the folder an earlier run labelled it into, or its label task
-    for start in range(0, len(names), batch_size):
-        batch = names[start:start + batch_size]
-        batch_name = f"{site_name}-{date}-{start // batch_size:04d}"
-        job = LabelJob(model_folder=model_folder, states_path=states["states"], cameras_path=cameras["cameras"],
-                       image_names=tuple(batch), images_dir=images_dir, observation_date=date, site=site_name,
-                       categories=categories, backend=backend, min_visible_px=site.labels.min_visible_px,
-                       min_visib_fract=site.labels.min_visib_fract,
-                       overlay_names=tuple(n for n in batch if n in overlays), crops=site.labels.crops,
-                       prefer=site.render.prefer, tie_tolerance_m=site.render.tie_tolerance_m,
-                       photo_versions=tuple((n, f"{listed[n].size}:{listed[n].modified_us}") for n in batch))
-        labelled_before = job.batch_folder(batches_dir)
-        if is_labelled_batch(labelled_before) and (not remote or all(is_fetched(listed[n], images_dir) for n in batch)):
-            slots.append(str(labelled_before))  # nothing to fetch or render: no tasks of its own
-            continue
-        fetched = fetch_photos.submit([listed[n] for n in batch], observation.images, site, images_dir,
-                                      batch_name) if remote else None
-        slots.append(label_batch.submit(job, str(batches_dir), batch_name, fetched))
-    cached = [slot for slot in slots if isinstance(slot, str)]
-    earlier = iter(cached_batches(cached, f"{site_name}-{date}") if cached else [])
-    labelled = iter([f.result() for f in _progress([s for s in slots if not isinstance(s, str)],
-                                                    f"{site_name} {date}")])
-    results = [next(earlier) if isinstance(slot, str) else next(labelled) for slot in slots]
-    manifest = {
-        "date": date, "images_dir": images_dir, "images_in_cache": remote, "batches": [r["folder"] for r in results],
-        "photos": len(posed), "labelled_photos": sum(r["images"] for r in results),
-        "labels": sum(r["labels"] for r in results),
-        "failed": missing + [f for r in results for f in r["failed"]],
-        "skipped": cameras["skipped"], "cached_batches": sum(r["cached"] for r in results),
-        "batches_total": len(results), "element_states": states["counts"],
-        "unscheduled_elements": states["unscheduled"],
-        "registration": json.loads((folder / "registration.json").read_text()),
-    }
-    write_bytes_atomically(folder / "manifest.json", (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
-    return manifest
+        as_built = None
+    states = select_elements(model_folder, schedule, as_built, date, folder)
+    photos = list_photos(observation.images, site)
+    plan = observation_batches(site_name, observation, site.labels,
+                               replace(site.render, backend=backend, batch_size=batch_size), model_folder,
+                               categories, states["states"], cameras["cameras"], cameras["images"], photos, cache)
+    labelling = [_label(batch, plan, observation.images, site) for batch in plan.to_label]
+    earlier = cached_batches(plan.labelled_folders, f"{site_name}-{date}") if plan.labelled_folders else []
+    results = plan.in_order(earlier, [f.result() for f in _progress(labelling, f"{site_name} {date}")])
+    return write_manifest(plan, results, cameras, states, cache)
+
+
+def _label(batch: PhotoBatch, plan: ObservationBatches, images: str, site: Site):
+    """The batch's label task, after a fetch task of its photos when they are remote."""
+    fetched = fetch_photos.submit(list(batch.photos), images, site, plan.images_dir, batch.name) \
+        if plan.images_in_cache else None
+    return label_batch.submit(batch.job, plan.batches_dir, batch.name, fetched)
 
 
 @plain_parameter_flow(name="label-site", flow_run_name="{site_file}")
@@ -158,7 +115,7 @@ def label_site(site_file: str, out: str = "out", dates: list[str] | None = None,
 
 
 def _name_remote_inputs(message: str, site, cache: Path) -> str:
-    """`message` with each copy of a remote input (bimlabel_core.storage.fetch.input_copy_path) replaced by its URL."""
+    """`message` with each copy of a remote input (bimlabel_core.storage.inputs.input_copy_path) replaced by its URL."""
     import re
 
     locations = [*site.ifc, site.schedule, site.categories]
@@ -190,15 +147,9 @@ def _label_site(site, site_out: Path, dates: list[str] | None, backend: str | No
             observe(str(site.path), site.name, date, model_folder, config.categories, schedule, ifc_paths,
                     str(site_out), backend, batch_size)
     release_labelling_memory()  # the photo buffers and ray tables, before the dataset's records load
-    manifests = []
-    for observation in site.observations:
-        path = cache / "observations" / observation.date.isoformat() / "manifest.json"
-        if path.is_file():
-            manifests.append(json.loads(path.read_text()))
-    settings = DatasetSettings(categories=config.categories, ratios=site.split.ratios,
-                               split_by=site.split.split_by, seed=site.split.seed if seed is None else seed,
-                               segmentation_format=site.labels.segmentation_format, photos=site.dataset.photos)
-    summary = write_site_dataset(site.name, manifests, settings, str(site_out))
+    manifests = read_manifests(site, cache)
+    summary = write_site_dataset(site.name, manifests, DatasetSettings.for_site(site, config.categories, seed),
+                                 str(site_out))
     visibility = write_visibility(model_folder, manifests, str(site_out))
     clashes = write_clashes(model_folder, manifests, str(site_out))
     report = {"site": site.name, "dataset": summary, "visibility": visibility, "clashing_pairs": clashes,

@@ -2,9 +2,10 @@
 registering block types.
 
 Prefect's server migrates its database and registers every installed block type each time it starts,
-even when nothing changed; for a run's temporary server that is about 0.6 s of its start (alembic,
-and importing every Prefect collection installed, prefect-dask's distributed among them). A server
-that did that work leaves a note here: which revision this Prefect version brought the database to.
+even when nothing changed: it runs alembic and imports every Prefect collection installed
+(prefect-dask's distributed among them). A server that did that work leaves a note here: which
+revision this Prefect version brought the database to (read from Prefect's own tables by
+prefect_patches.database_state).
 The next temporary server skips both steps only while the note holds: the same Prefect version, the
 database at that revision, block types present. Anything else (another database in the environment or
 a profile, a new Prefect, a reset or deleted database) and Prefect does its full start.
@@ -18,18 +19,13 @@ from __future__ import annotations
 
 import json
 import os
-import sqlite3
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from bimlabel_core.files.atomic_files import write_bytes_atomically
+from flows.prefect_patches import SKIP_START_WORK, database_state
 
 NOTE = "bimlabel-database.json"
-SKIP_START_WORK = {
-    "PREFECT_SERVER_DATABASE_MIGRATE_ON_START": "false",
-    "PREFECT_SERVER_REGISTER_BLOCKS_ON_START": "false",
-    "PREFECT_SERVER_MEMOIZE_BLOCK_AUTO_REGISTRATION": "false",  # else it imports the collections anyway
-}
 
 
 def prefect_home() -> Path:
@@ -105,7 +101,7 @@ def start_settings() -> dict[str, str]:
         note = json.loads((prefect_home() / NOTE).read_text())
     except (OSError, ValueError):
         return {}
-    state = _state(database)
+    state = database_state(database)
     current = state is not None and state[1] > 0 and note == {
         "database": str(database), "prefect": _prefect_version(), "revision": state[0]}
     return dict(SKIP_START_WORK) if current else {}
@@ -114,7 +110,7 @@ def start_settings() -> dict[str, str]:
 def record_started() -> None:
     """After a server that did its full start answered: note the database's revision."""
     database = default_database()
-    state = _state(database) if database is not None and database.is_file() else None
+    state = database_state(database) if database is not None and database.is_file() else None
     if state is None:
         return
     note = {"database": str(database), "prefect": _prefect_version(), "revision": state[0]}
@@ -124,17 +120,6 @@ def record_started() -> None:
 def forget() -> None:
     """Drop the note (the next temporary server does its full start)."""
     (prefect_home() / NOTE).unlink(missing_ok=True)
-
-
-def _state(database: Path) -> tuple[str, int] | None:
-    """(alembic revision, number of block types) of the database, None when it cannot be read."""
-    try:
-        with sqlite3.connect(f"{database.as_uri()}?mode=ro", uri=True, timeout=1.0) as connection:
-            (revision,) = connection.execute("SELECT version_num FROM alembic_version").fetchone()
-            (block_types,) = connection.execute("SELECT count(*) FROM block_type").fetchone()
-        return str(revision), int(block_types)
-    except (sqlite3.Error, TypeError, ValueError):
-        return None
 
 
 def _prefect_version() -> str:

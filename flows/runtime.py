@@ -32,7 +32,7 @@ def start_prefect(quiet: bool = False) -> Callable[[], None]:
         os.environ.setdefault(key, value)
     temporary = None
     if "PREFECT_API_URL" not in os.environ:
-        from flows import server
+        from flows import local_database, prefect_patches, server
 
         state = server.running_state()
         if state is not None:
@@ -43,7 +43,9 @@ def start_prefect(quiet: bool = False) -> Callable[[], None]:
             atexit.register(temporary.stop)  # registered before Prefect's exit hooks, so it runs after them
             os.environ["PREFECT_API_URL"] = temporary.api_url  # read by Prefect's settings at its import
             os.environ.update(server.client_settings_for(temporary.auth))
-        os.environ.setdefault("PREFECT_API_SSL_CERT_FILE", str(_plain_http_ca_bundle()))
+        # plain HTTP on loopback: Prefect's clients need no CA bundle, yet each loads one
+        bundle = prefect_patches.plain_http_ca_bundle(local_database.make_prefect_home())
+        os.environ.setdefault("PREFECT_API_SSL_CERT_FILE", str(bundle))
 
     def ready(first_run: bool = False) -> None:
         """first_run: nothing was labelled into this output before, so the run's first tasks will
@@ -59,14 +61,13 @@ def start_prefect(quiet: bool = False) -> Callable[[], None]:
 
 
 FIRST_TASKS_MODULES = ("ifcopenshell.geom", "pycolmap", "pyarrow.parquet")
-"""What a first run's first tasks import besides numba (the IFC and COLMAP readers, 0.5 s)."""
+"""What a first run's first tasks import besides numba (the IFC and COLMAP readers)."""
 
 
 def _use_the_wait(temporary) -> None:
-    """Numba's start (its registries, 0.6 s), then each of FIRST_TASKS_MODULES, until the server
-    answers: what a first run's first tasks would load, loaded while its temporary server starts (the
-    server's start, about 4 s here, is the longer of the two). A rerun, which may need none of them,
-    loads them only where its tasks do."""
+    """Numba's start (its registries), then each of FIRST_TASKS_MODULES, until the server answers:
+    what a first run's first tasks would load, loaded while its temporary server starts, which takes
+    the longer of the two. A rerun, which may need none of them, loads them only where its tasks do."""
     import importlib
 
     steps = [_start_numba, *(functools.partial(importlib.import_module, name) for name in FIRST_TASKS_MODULES)]
@@ -82,30 +83,14 @@ def _start_numba() -> None:
     start_numba()
 
 
-def _plain_http_ca_bundle() -> Path:
-    """A CA bundle of one certificate for Prefect's clients of a server bimlabel started: its API is
-    plain HTTP on loopback, so no certificate is ever checked, yet every client Prefect makes loads
-    its whole CA bundle (certifi's 140 certificates, about 30 ms a client, 4 clients in a short run)."""
-    import certifi
-
-    from bimlabel_core.files.atomic_files import write_bytes_atomically
-    from flows.local_database import make_prefect_home
-
-    path = make_prefect_home() / "bimlabel-plain-http-ca.pem"
-    if not path.is_file():
-        text = Path(certifi.where()).read_text()
-        end = "-----END CERTIFICATE-----"
-        write_bytes_atomically(path, (text[:text.index(end) + len(end)] + "\n").encode())
-    return path
-
-
 def dry_run(site, dates: list[str] | None) -> str:
     """What a run would read, without Prefect and without rendering, once the pre-flight
     (check_site_inputs with `out`) has parsed every input: each reconstruction's posed photos and
     whether they are present. ValueError for a problem."""
     from bimlabel_core.cameras.poses import load_reconstruction
     from bimlabel_core.config.site import is_url
-    from bimlabel_core.storage.fetch import list_images, storage_options_for
+    from bimlabel_core.storage.options import storage_options_for
+    from bimlabel_core.storage.photos import list_images
 
     lines = [f"site {site.name}: {len(site.ifc)} IFC file(s)"]  # parsed by the pre-flight before this
     for obs in site.observations_for(dates):

@@ -1,12 +1,12 @@
 """Local Prefect servers: the background one of `bimlabel server start|stop|status`, which later runs
 reuse, and the temporary one a run starts for itself when none is up.
 
-Prefect's own ephemeral API costs a short run several seconds: the run's process imports the whole
-server package (about 3 s here) only to start the server in a subprocess, which imports it again, and
-then waits for it. A run of `bimlabel label` instead starts the temporary server first thing, before
-its own imports and checks, so the two start-ups overlap, and points PREFECT_API_URL at it; it is the
-same Prefect app (flows.prefect_app) on the same database, with the UI off as in Prefect's ephemeral
-mode, and it is stopped when the run ends. A run uses the background server instead when
+Prefect's own ephemeral API has the run's process import the whole server package only to start the
+server in a subprocess, which imports it again, and then wait for it. A run of `bimlabel label`
+instead starts the temporary server first thing, before its own imports and checks, so the two
+start-ups overlap, and points PREFECT_API_URL at it; it is the same Prefect app (flows.prefect_app) on
+the same database, set up as Prefect's ephemeral server is (prefect_patches.server_app_environment),
+and it is stopped when the run ends. A run uses the background server instead when
 PREFECT_API_URL is not set and the server answers its health check.
 
 The background server is guarded for unattended (nightly) use. `start` binds its port itself and
@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import BinaryIO, Literal
 
 from bimlabel_core.files.atomic_files import write_file_atomically
-from flows import local_database
+from flows import local_database, prefect_patches
 
 DEFAULT_PORT = 4200
 START_TIMEOUT_S = 90.0
@@ -294,14 +294,12 @@ def _launch(listening: socket.socket | int, temporary: bool, log: BinaryIO, auth
     its environment. The background server gets a session of its own (it outlives the command that
     started it); a temporary one stays in the run's process group and, on Linux, is sent SIGTERM by the
     kernel when the run dies, even by SIGKILL."""
-    env = {**os.environ, "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "PREFECT__SERVER_FINAL": "1",
-           **(settings or {})}
+    env = {**os.environ, "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+           **prefect_patches.server_app_environment(temporary), **(settings or {})}
     env.pop("PREFECT_API_URL", None)
     env.pop(SERVER_AUTH_VARIABLE, None)
     if auth_string:
         env[SERVER_AUTH_VARIABLE] = auth_string
-    if temporary:  # what Prefect's ephemeral server sets: no UI, only the services a run needs
-        env.update({"PREFECT_UI_ENABLED": "0", "PREFECT__SERVER_EPHEMERAL": "1"})
     if isinstance(listening, socket.socket):
         where, inherited = ["--fd", str(listening.fileno())], (listening.fileno(),)
     else:

@@ -1,12 +1,13 @@
 """Task runners by name for the photo batches of an observation: `threads` (default) or `dask` (prefect-dask).
 
-threads: a pool of 4 threads in the flow's process; rendering releases the GIL (numba), and one photo
-renders at a time per process (label_batch._RENDER_SLOT) while downloads and PNG writes overlap it.
+threads: a pool of THREAD_WORKERS threads in the flow's process; rendering releases the GIL (numba),
+and the process's labelling state bounds the photos in flight whatever the number of threads
+(bimlabel_core.labels.labelling_state.PHOTOS_IN_FLIGHT), while downloads and PNG writes overlap them.
 
 dask: the batches run in the worker processes of a dask.distributed cluster, either a temporary local
 one (`workers` processes of 2 threads, started for the whole site run and closed after it) or the one
 whose scheduler is at `dask_address`. Each worker keeps its model and renderer between batches
-(label_batch caches them per process), so they are built once per worker and observation. Task runs
+(the process's labelling state keeps them), so they are built once per worker and observation. Task runs
 report to the Prefect API from the workers: the API this process uses (a server, or a temporary one of
 the run's) is pinned in the settings the tasks carry, so a worker never starts an API of its own.
 Workers of a remote cluster must reach that API, import bimlabel, and see the same paths (site inputs
@@ -25,6 +26,7 @@ from typing import TYPE_CHECKING
 from urllib.parse import urlparse
 
 from bimlabel_core.runtime.malloc_heap import ARENAS
+from flows import prefect_patches
 
 if TYPE_CHECKING:
     from prefect.task_runners import TaskRunner
@@ -99,7 +101,7 @@ def run_api_url() -> str:
     if context is None or context.client is None:
         raise RuntimeError("run_api_url() is only known inside a flow run")
     url = str(context.client.api_url)
-    if urlparse(url).hostname == "ephemeral-prefect":  # the in-process API: no URL another process could use
+    if prefect_patches.is_in_process_api(url):  # no URL another process could use
         raise ValueError("the dask runner needs a Prefect API over HTTP: start one with `bimlabel server start`")
     return url
 

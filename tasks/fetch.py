@@ -1,4 +1,4 @@
-"""Fetch photos and inputs from local folders, SMB, SFTP or S3 (thin wrappers over bimlabel_core.storage.fetch)."""
+"""Fetch photos and inputs from local folders, SMB, SFTP or S3 (thin wrappers over bimlabel_core.storage)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,21 @@ from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
 from bimlabel_core.config.site import Site, is_url
-from bimlabel_core.storage import fetch
+from bimlabel_core.storage.errors import StorageError
+from bimlabel_core.storage.gates import TransferGates
+from bimlabel_core.storage.inputs import fetch_location, input_copy_path
+from bimlabel_core.storage.options import storage_options_for
+from bimlabel_core.storage.photos import RemoteFile, fetch_files, list_images
+
+_GATES = TransferGates()
+
+
+def transfer_gates() -> TransferGates:
+    """The per-server login lock and transfer slots of this process: the fetch tasks running at once share
+    smbclient's one pooled connection per server, so they all take turns through these. The tasks reach
+    them through this function, not a global they refer to, so that Dask pickles them by reference (the
+    gates hold locks, which do not pickle)."""
+    return _GATES
 
 
 def _transient_failure(task, task_run, state) -> bool:
@@ -17,7 +31,7 @@ def _transient_failure(task, task_run, state) -> bool:
     what it could)."""
     try:
         state.result()
-    except fetch.StorageError as exc:
+    except StorageError as exc:
         return exc.transient
     except ValueError:
         return False
@@ -28,15 +42,15 @@ def _transient_failure(task, task_run, state) -> bool:
 
 @task(retries=3, retry_delay_seconds=[2, 5, 15], retry_condition_fn=_transient_failure, cache_policy=NO_CACHE,
       task_run_name="list-{url}")
-def list_photos(url: str, site: Site) -> list[fetch.RemoteFile]:
-    return fetch.list_images(url, fetch.storage_options_for(url, site))
+def list_photos(url: str, site: Site) -> list[RemoteFile]:
+    return list_images(url, storage_options_for(url, site), gates=transfer_gates())
 
 
 @task(cache_policy=NO_CACHE, task_run_name="fetch-{batch_name}")
-def fetch_photos(files: list[fetch.RemoteFile], url: str, site: Site, dest_dir: str, batch_name: str) -> dict:
+def fetch_photos(files: list[RemoteFile], url: str, site: Site, dest_dir: str, batch_name: str) -> dict:
     """Photos of one batch into dest_dir (files already complete are kept); per-file failures are
     reported, not raised."""
-    report = fetch.fetch_files(files, url, dest_dir, fetch.storage_options_for(url, site))
+    report = fetch_files(files, url, dest_dir, storage_options_for(url, site), gates=transfer_gates())
     if report.fetched:
         get_run_logger().info("%s: fetched %d photos (%d bytes), %d already there", batch_name,
                               len(report.fetched), report.bytes_fetched, len(report.skipped))
@@ -48,5 +62,5 @@ def local_input(location: str, site: Site, cache_dir: Path, name: str) -> str:
     revalidated against the storage on every call (fetched again when the remote one changed)."""
     if not is_url(location):
         return location
-    dest = fetch.input_copy_path(location, cache_dir, name)
-    return str(fetch.fetch_location(location, dest, fetch.storage_options_for(location, site)))
+    dest = input_copy_path(location, cache_dir, name)
+    return str(fetch_location(location, dest, storage_options_for(location, site), gates=transfer_gates()))

@@ -1,4 +1,4 @@
-"""Load the site's BIM model through the Parquet cache (thin wrapper over bimlabel_core.cache)."""
+"""Load the site's BIM model through the Parquet cache (thin wrapper over bimlabel_core.bim.model_cache)."""
 
 from __future__ import annotations
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 from prefect import get_run_logger, task
@@ -9,6 +10,23 @@ from prefect.cache_policies import NO_CACHE
 
 from bimlabel_core.labels.batch_summary import is_labelled_batch, read_batch_summary, summarise_records
 from bimlabel_core.labels.label_job import LabelJob
+from bimlabel_core.labels.labelling_state import LabellingState
+
+_STATE: LabellingState | None = None
+_STATE_LOCK = threading.Lock()
+
+
+def labelling_state() -> LabellingState:
+    """What this process keeps between the photo batches it labels (models, renderers, photo buffers, and
+    the slots that bound photos in flight), made by the first batch it labels. One per process: Prefect
+    runs the batch tasks in threads of one process, or in Dask worker processes, each with its own. The
+    tasks reach it through this function, not a global they refer to, so that Dask pickles them by
+    reference (a LabellingState holds locks, which do not pickle)."""
+    global _STATE
+    with _STATE_LOCK:
+        if _STATE is None:
+            _STATE = LabellingState()
+        return _STATE
 
 
 @task(cache_policy=NO_CACHE, task_run_name="label-{batch_name}")
@@ -26,7 +44,7 @@ def label_batch(job: LabelJob, batches_dir: str, batch_name: str, fetched: dict 
     else:
         from bimlabel_core.labels.label_batch import run_label_job  # numba, OpenCV: not needed for a cached batch
 
-        summary = summarise_records(run_label_job(job, folder))  # what it wrote, not read back
+        summary = summarise_records(run_label_job(job, folder, labelling_state()))  # what it wrote, not read back
     result = batch_result(folder, summary, cached, failed_fetch)
     get_run_logger().info("%s: %d photos, %d labels, %d failed%s", batch_name, result["images"], result["labels"],
                           len(result["failed"]), " (cached)" if cached else "")
@@ -44,13 +62,12 @@ def cached_batches(folders: list[str], observation: str) -> list[dict]:
 
 
 def release_labelling_memory() -> None:
-    """What this process keeps between photo batches (bimlabel_core.labels.label_batch.release_photo_memory),
-    when it labelled any: called after the last batch, so that writing the dataset does not come on
-    top of it. A run that labelled nothing here (a rerun, Dask workers) never loads the labelling code."""
-    import sys
-
-    if "bimlabel_core.labels.label_batch" in sys.modules:
-        sys.modules["bimlabel_core.labels.label_batch"].release_photo_memory()
+    """Free what this process keeps between photo batches (LabellingState.release): called after the
+    last batch, so that writing the dataset does not come on top of it."""
+    with _STATE_LOCK:
+        state = _STATE
+    if state is not None:
+        state.release()
 
 
 def batch_result(folder: Path, summary: dict, cached: bool, failed_fetch: dict[str, str] | None = None) -> dict:

@@ -18,6 +18,7 @@ import numpy.typing as npt
 import pyarrow as pa
 
 from bimlabel_core.bim.categories import CategoryConfig, ElementFacts, match_rule
+from bimlabel_core.config.site import ModelConfig
 
 log = logging.getLogger(__name__)
 
@@ -48,10 +49,10 @@ ELEMENT_SCHEMA = pa.schema([
 class ZipLimits:
     """How far an .ifczip member may expand (a zip bomb is refused before it is read)."""
 
-    max_bytes: int = 4096 * 2**20
-    """Expanded size of the IFC member, bytes."""
-    max_ratio: float = 200.0
-    """Expanded size / compressed size (IFC text compresses about 5x)."""
+    max_bytes: int = ModelConfig.ifczip_max_bytes
+    """Expanded size of the IFC member, bytes ([model] ifczip_max_mb)."""
+    max_ratio: float = ModelConfig.ifczip_max_ratio
+    """Expanded size / compressed size ([model] ifczip_max_ratio; IFC text compresses about 5x)."""
 
 
 DEFAULT_ZIP_LIMITS = ZipLimits()
@@ -62,9 +63,10 @@ class IngestSettings:
     """How IFC files become meshes."""
 
     geometry_library: GeometryLibrary = "hybrid-cgal-simple-opencascade"
-    """ifcopenshell geometry kernel; the hybrid one measured fastest here with identical volumes."""
+    """ifcopenshell geometry kernel: the hybrid one is the fastest and gives the same volumes
+    (bench/ingest.py)."""
     num_threads: int = 1
-    """Iterator threads; more were slower on a 2-core machine."""
+    """Threads of ifcopenshell's geometry iterator."""
     duplicate_priority: tuple[str, ...] = ()
     """File names (or stems), first wins, for a GlobalId that two files model differently."""
     categories: CategoryConfig = field(default_factory=CategoryConfig)

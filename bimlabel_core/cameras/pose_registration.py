@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
-from os import PathLike
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -17,6 +16,7 @@ from bimlabel_core.cameras.poses import (
     write_camera_table,
 )
 from bimlabel_core.cameras.registration import Registration, registration_from_spec
+from bimlabel_core.config.site import RegistrationSpec
 from bimlabel_core.files.atomic_files import write_bytes_atomically
 from bimlabel_core.files.digests import file_digest
 from bimlabel_core.files.parquet_tables import read_parquet
@@ -25,18 +25,18 @@ POSES_VERSION = "1"
 """Bump when the same inputs would give other poses or another registration."""
 
 
-def register_reconstruction(reconstruction_dir: str | Path, spec, base_dir: str | Path,
+def register_reconstruction(reconstruction_dir: str | Path, spec: RegistrationSpec,
                             ifc_path: str | Path | None = None) -> tuple[PoseSet, Registration]:
     """Poses of the reconstruction moved into the BIM frame (metres) by the site file's registration."""
     poses = load_reconstruction(reconstruction_dir)
     ifc_file = None
-    if isinstance(spec, Mapping) and spec.get("ifc_map_conversion"):
+    if spec.method == "ifc_map_conversion":
         if ifc_path is None:
             raise ValueError("registration ifc_map_conversion needs an IFC file")
         from bimlabel_core.bim.ifc_model import open_ifc
 
         ifc_file = open_ifc(ifc_path)
-    registration = registration_from_spec(spec, base_dir, ifc_file=ifc_file)
+    registration = registration_from_spec(spec, ifc_file=ifc_file)
     return poses.transformed(registration.world_from_sfm), registration
 
 
@@ -57,50 +57,66 @@ def registration_report(poses: PoseSet, registration: Registration) -> dict:
     }
 
 
-def write_observation_cameras(poses: PoseSet, registration: Registration, folder: Path) -> Path:
-    """cameras.parquet and registration.json in folder; returns the camera table's path."""
+def write_observation_cameras(poses: PoseSet, registration: Registration, folder: Path) -> tuple[Path, dict]:
+    """cameras.parquet and registration.json in folder; returns the camera table's path and the report."""
     folder.mkdir(parents=True, exist_ok=True)
     path = write_camera_table(camera_table(poses), folder / "cameras.parquet")
-    text = json.dumps(registration_report(poses, registration), indent=1, sort_keys=True)
+    report = registration_report(poses, registration)
+    text = json.dumps(report, indent=1, sort_keys=True)
     write_bytes_atomically(folder / "registration.json", (text + "\n").encode())
-    return path
+    return path, json.loads(text)  # as a rerun reads it back
 
 
-def observation_inputs_digest(reconstruction_dir: str | Path, spec, base_dir: str | Path,
+def _site_file_form(spec: RegistrationSpec) -> str | dict[str, Any]:
+    """The registration as the site file writes it ("identity", {"gcp": path}, {"world_from_sfm": rows},
+    {"ifc_map_conversion": true}): the form the camera digest has always hashed, so that the caches of
+    earlier runs stay valid."""
+    if spec.method == "identity":
+        return "identity"
+    if spec.method == "gcp":
+        return {"gcp": spec.gcp}
+    if spec.method == "matrix":
+        return {"world_from_sfm": [list(row) for row in spec.world_from_sfm]}
+    if spec.method == "ifc_map_conversion":
+        return {"ifc_map_conversion": True}
+    raise ValueError(f"registration method {spec.method!r} is not known")
+
+
+def observation_inputs_digest(reconstruction_dir: str | Path, spec: RegistrationSpec,
                               ifc_path: str | Path | None = None) -> str:
     """SHA-256 over what an observation's poses depend on: the model files pycolmap reads, the
-    registration spec, and the control point file or the IFC model that the spec names."""
+    registration, and the control point file or the IFC model that it names."""
     files = reconstruction_files(reconstruction_dir)
-    # the same spec forms registration_from_spec reads files for
-    if isinstance(spec, Mapping) and isinstance(spec.get("gcp"), str | PathLike):
-        files.append(Path(base_dir) / spec["gcp"])
-    if isinstance(spec, Mapping) and spec.get("ifc_map_conversion") and ifc_path is not None:
+    if spec.method == "gcp":
+        files.append(Path(spec.gcp))
+    if spec.method == "ifc_map_conversion" and ifc_path is not None:
         files.append(Path(ifc_path))
     present = [f for f in files if f.is_file()]  # a missing one fails in the registration, by name
-    extra = json.dumps({"spec": spec, "missing": [str(f) for f in files if f not in present],
+    extra = json.dumps({"spec": _site_file_form(spec), "missing": [str(f) for f in files if f not in present],
                         "version": POSES_VERSION}, sort_keys=True, default=str)
     return file_digest(present, extra)
 
 
-def observation_cameras(reconstruction_dir: str | Path, spec, base_dir: str | Path, ifc_path: str | Path | None,
+def observation_cameras(reconstruction_dir: str | Path, spec: RegistrationSpec, ifc_path: str | Path | None,
                         folder: str | Path) -> dict:
     """The observation's cameras.parquet and registration.json in folder, computed once per inputs.
 
     A rerun whose inputs hash as before reads the summary back instead of reading the reconstruction
     again. Returns ``cameras`` (the table's path), ``images`` (posed image names, table order),
-    ``skipped`` ([name, reason] pairs) and ``method`` (of the registration).
+    ``skipped`` ([name, reason] pairs), ``method`` (of the registration) and ``registration`` (the
+    report of registration.json: residuals, scale, counts).
     """
     folder = Path(folder)
-    digest = observation_inputs_digest(reconstruction_dir, spec, base_dir, ifc_path)
+    digest = observation_inputs_digest(reconstruction_dir, spec, ifc_path)
     cameras, report, key = folder / "cameras.parquet", folder / "registration.json", folder / "cameras.digest"
     if key.is_file() and key.read_text().strip() == digest and cameras.is_file() and report.is_file():
         summary = json.loads(report.read_text())
         names = read_parquet(cameras, columns=["image_name"]).column("image_name").to_pylist()
         return {"cameras": str(cameras), "images": names, "skipped": summary["skipped"],
-                "method": summary["method"]}
+                "method": summary["method"], "registration": summary}
     key.unlink(missing_ok=True)  # the outputs below are of new inputs until the digest says so
-    poses, registration = register_reconstruction(reconstruction_dir, spec, base_dir, ifc_path)
-    path = write_observation_cameras(poses, registration, folder)
+    poses, registration = register_reconstruction(reconstruction_dir, spec, ifc_path)
+    path, summary = write_observation_cameras(poses, registration, folder)
     write_bytes_atomically(key, (digest + "\n").encode())
     return {"cameras": str(path), "images": [p.name for p in poses.images],
-            "skipped": [list(s) for s in poses.skipped], "method": registration.method}
+            "skipped": [list(s) for s in poses.skipped], "method": registration.method, "registration": summary}

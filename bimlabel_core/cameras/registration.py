@@ -5,7 +5,7 @@ from __future__ import annotations
 import csv
 import itertools
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
+from bimlabel_core.config.site import RegistrationSpec
 from bimlabel_core.geometry.similarity import MatrixType, decompose_similarity, similarity_matrix, transform_points
 
 if TYPE_CHECKING:
@@ -47,12 +48,6 @@ class Registration:
 def _without_evidence(world_from_sfm: MatrixType, method: str) -> Registration:
     scale, _, _ = decompose_similarity(world_from_sfm)
     return Registration(world_from_sfm, scale, np.zeros(0, bool), np.zeros(0), math.nan, (), method)
-
-
-
-
-
-
 
 
 def _point_pairs(src: npt.ArrayLike, dst: npt.ArrayLike) -> tuple[MatrixType, MatrixType]:
@@ -303,54 +298,51 @@ def world_from_map(ifc_file: ifcopenshell.file) -> MatrixType:
     return np.linalg.inv(map_from_ifc(ifc_file))
 
 
+IFC_MAP_CONVERSION_FORM = "{'ifc_map_conversion': True}"
+"""How errors of an IfcMapConversion registration name it: its site-file form."""
+
+
 def registration_from_spec(
-    spec: Any,
-    base_dir: str | PathLike[str] = ".",
+    spec: RegistrationSpec,
     ifc_file: ifcopenshell.file | None = None,
     threshold_m: float = 0.1,
     iterations: int = 1000,
     seed: int = 0,
 ) -> Registration:
-    """Resolve an observation's ``registration`` value from the site file.
+    """Resolve an observation's ``registration`` (the site file's, parsed by bimlabel_core.config.site).
 
     Parameters
     ----------
-    spec : str or mapping
-        ``"identity"``; ``{"world_from_sfm": [[4x4]]}`` (a similarity, re-orthonormalised);
-        ``{"gcp": "gcp.csv"}`` (relative to ``base_dir``); ``{"ifc_map_conversion": true}`` (the
-        reconstruction is in map coordinates, metres, so world_from_sfm = :func:`world_from_map`).
-    base_dir : path-like
-        Folder that relative paths are resolved against (the site file's).
+    spec : RegistrationSpec
+        'identity'; 'matrix' (its world_from_sfm, re-orthonormalised); 'gcp' (RANSAC over the control
+        points of its file); 'ifc_map_conversion' (the reconstruction is in map coordinates, metres,
+        so world_from_sfm = :func:`world_from_map`).
     ifc_file : ifcopenshell.file, optional
-        The model, needed for ``ifc_map_conversion``.
+        The model, needed for 'ifc_map_conversion'.
     threshold_m, iterations, seed
         For :func:`similarity_ransac` on control points.
 
     Returns
     -------
     Registration
-        ValueError, naming the spec, for any other spec or invalid parts.
+        ValueError for an unreadable control-point file, a fit that fails, or a map conversion that is
+        not a similarity.
     """
-    if isinstance(spec, str) and spec == "identity":
+    if spec.method == "identity":
         return _without_evidence(np.eye(4), "identity")
-    if isinstance(spec, Mapping) and len(spec) == 1:
-        ((key, value),) = spec.items()
-        if key == "world_from_sfm":
-            scale, rotation, translation = decompose_similarity(value, what=f"registration {spec!r}")
-            return _without_evidence(similarity_matrix(scale, rotation, translation), "matrix")
-        if key == "gcp" and isinstance(value, str | PathLike):
-            names, points_sfm, points_world = read_gcp_csv(Path(base_dir) / value)
-            return similarity_ransac(points_sfm, points_world, threshold_m, iterations, seed, names)
-        if key == "ifc_map_conversion" and value is True:
-            if ifc_file is None:
-                raise ValueError(f"registration {spec!r} needs the IFC model, none was given")
-            matrix = world_from_map(ifc_file)
-            decompose_similarity(matrix, what=f"registration {spec!r} (IfcMapConversionScaled factors)")
-            return _without_evidence(matrix, "ifc_map_conversion")
-    raise ValueError(
-        f"registration {spec!r} is not understood; expected 'identity', {{world_from_sfm = [[4x4]]}}, "
-        "{gcp = 'file.csv'} or {ifc_map_conversion = true}"
-    )
+    if spec.method == "matrix":
+        scale, rotation, translation = decompose_similarity(spec.world_from_sfm, what="registration world_from_sfm")
+        return _without_evidence(similarity_matrix(scale, rotation, translation), "matrix")
+    if spec.method == "gcp":
+        names, points_sfm, points_world = read_gcp_csv(spec.gcp)
+        return similarity_ransac(points_sfm, points_world, threshold_m, iterations, seed, names)
+    if spec.method == "ifc_map_conversion":
+        if ifc_file is None:
+            raise ValueError(f"registration {IFC_MAP_CONVERSION_FORM} needs the IFC model, none was given")
+        matrix = world_from_map(ifc_file)
+        decompose_similarity(matrix, what=f"registration {IFC_MAP_CONVERSION_FORM} (IfcMapConversionScaled factors)")
+        return _without_evidence(matrix, "ifc_map_conversion")
+    raise ValueError(f"registration method {spec.method!r} is not known")
 
 
 def _surface_samples(triangles: MatrixType, samples_per_m2: float) -> tuple[Any, npt.NDArray[np.int64]]:
@@ -400,7 +392,7 @@ def _point_to_plane_step(
         columns.append(np.einsum("ij,ij->i", normals, centred)[:, None])
     residual = np.einsum("ij,ij->i", normals, targets - points)
     x = np.linalg.lstsq(np.hstack(columns), residual, rcond=None)[0]
-    from scipy.spatial.transform import Rotation  # scipy.spatial costs 0.4 s to import: only here
+    from scipy.spatial.transform import Rotation  # scipy.spatial is slow to import: only here
 
     rotation = Rotation.from_rotvec(x[:3]).as_matrix()
     scale = 1.0 + x[6] if with_scale else 1.0

@@ -5,7 +5,7 @@ e.g. ``site.toml: observations[2].date: 'June' is not a date (expected YYYY-MM-D
 resolved against the site file's folder; URLs (``smb://``, ``sftp://``, ``s3://``, ``file://``) are
 kept as written. Secrets never come from the file: an option of a ``[storage.<protocol>]`` table
 (at any depth) whose name contains one of :data:`SECRET_WORDS` is refused, and ``<option>_env =
-"VAR"`` names the environment variable holding it, which :func:`bimlabel_core.storage.fetch.storage_options_for`
+"VAR"`` names the environment variable holding it, which :func:`bimlabel_core.storage.options.storage_options_for`
 reads at the same depth.
 """
 
@@ -24,8 +24,6 @@ from types import MappingProxyType
 from typing import Any, Literal, get_args
 from urllib.parse import urlsplit
 
-from bimlabel_core.geometry.similarity import decompose_similarity
-
 URL_SCHEMES = ("smb", "sftp", "s3", "file")
 """fsspec protocols a location may use; anything else without ``://`` is a local path."""
 SECRET_WORDS = ("password", "passphrase", "secret", "token", "key")
@@ -42,9 +40,15 @@ _URL_PATTERN = re.compile(r"([A-Za-z][A-Za-z0-9+.-]*)://")
 _DATE_PATTERN = re.compile(r"\d{4}-\d{2}-\d{2}")
 
 SegmentationFormat = Literal["rle", "polygon"]
+"""How an annotation's mask is written: compressed RLE (the contract's) or polygons."""
 SplitBy = Literal["image", "observation"]
+"""What a split places: each photo on its own, or all photos of an observation date together."""
 PhotoPlacement = Literal["copy", "symlink"]
+"""How the dataset holds the user's photos (never a hard link)."""
 RegistrationMethod = Literal["identity", "gcp", "matrix", "ifc_map_conversion"]
+"""How an observation's SfM frame is mapped to the BIM frame."""
+SPLITS = ("train", "val", "test")
+"""The dataset's splits, in the order of ``[split] ratios`` (and of ``split_indices``' 0, 1, 2)."""
 
 
 def is_url(location: str) -> bool:
@@ -67,7 +71,8 @@ def protocol_of(location: str) -> str:
 
 @dataclass(frozen=True)
 class RegistrationSpec:
-    """An observation's ``registration``, as written; :meth:`to_spec` feeds ``registration_from_spec``."""
+    """An observation's ``registration``, validated (the site file's forms are parsed here only); what
+    :func:`bimlabel_core.cameras.registration.registration_from_spec` resolves."""
 
     method: RegistrationMethod
     """'identity', 'gcp' (control points), 'matrix' (a given world_from_sfm) or 'ifc_map_conversion'."""
@@ -76,17 +81,13 @@ class RegistrationSpec:
     world_from_sfm: tuple[tuple[float, ...], ...] | None = None
     """4x4 similarity, rows, SfM units -> BIM frame in metres (method 'matrix'); checked to be one."""
 
-    def to_spec(self) -> str | dict[str, Any]:
-        """The site-file form understood by :func:`bimlabel_core.cameras.registration.registration_from_spec`."""
-        if self.method == "identity":
-            return "identity"
-        if self.method == "gcp":
-            return {"gcp": self.gcp}
-        if self.method == "matrix":
-            return {"world_from_sfm": [list(row) for row in self.world_from_sfm or ()]}
-        if self.method == "ifc_map_conversion":
-            return {"ifc_map_conversion": True}
-        raise ValueError(f"registration method {self.method!r} is not known")
+    def __post_init__(self) -> None:
+        if self.method not in get_args(RegistrationMethod):
+            raise ValueError(f"registration method {self.method!r} is not known")
+        if (self.method == "gcp") != (self.gcp is not None):
+            raise ValueError(f"registration {self.method!r}: a control-point file goes with method 'gcp' only")
+        if (self.method == "matrix") != (self.world_from_sfm is not None):
+            raise ValueError(f"registration {self.method!r}: a world_from_sfm matrix goes with method 'matrix' only")
 
 
 @dataclass(frozen=True)
@@ -103,7 +104,7 @@ class Observation:
     """How SfM coordinates map to the BIM frame."""
     as_built: str | None = None
     """Optional ``GlobalId,status`` table (absolute local path or URL), or "computed": detect built
-    elements from the reconstruction's points (as_built.detect_as_built)."""
+    elements from the reconstruction's points (fourd.detection.detect_as_built)."""
 
 
 @dataclass(frozen=True)
@@ -164,7 +165,9 @@ class RenderSettings:
     """IFC file names whose elements win depth ties first (in this order), then the site's `ifc` order:
     for elements modelled twice in federated models (e.g. window frames in two trades' files)."""
     tie_tolerance_m: float = 0.001
-    """Surfaces this close along a ray are a tie, decided by `prefer` / file order, metres."""
+    """Surfaces along one ray within this depth of the nearest (coincident faces of elements modelled
+    twice, as in federated models) are a tie, decided by `prefer` / file order, so the label cannot
+    flip between them under a tiny pose change; metres."""
 
 
 @dataclass(frozen=True)
@@ -372,7 +375,7 @@ def _observations(ctx: _Context, value: Any) -> tuple[Observation, ...]:
 
 
 COMPUTED = "computed"
-"""`as_built = "computed"`: detect built elements from the reconstruction's points (as_built.py)."""
+"""`as_built = "computed"`: detect built elements from the reconstruction's points (fourd.detection)."""
 
 REGISTRATION_FORMS = ("'identity', {gcp = \"gcp.csv\"}, {world_from_sfm = [[4x4]]} "
                       "or {ifc_map_conversion = true}")
@@ -396,6 +399,8 @@ def _registration(ctx: _Context, value: Any, key: str) -> RegistrationSpec:
 
 
 def _matrix(ctx: _Context, value: Any, key: str) -> tuple[tuple[float, ...], ...]:
+    from bimlabel_core.geometry.similarity import decompose_similarity  # numpy: only for a site with a matrix
+
     rows = value if isinstance(value, list) else []
     if len(rows) != 4 or not all(isinstance(row, list) and len(row) == 4 for row in rows):
         shape = f"{len(rows)} rows" if rows else repr(value)

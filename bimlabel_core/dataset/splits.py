@@ -1,4 +1,4 @@
-"""Train/val/test splits and the overlay sample: seeded, by image or by observation date.
+"""Train/val/test splits, seeded, by image or by observation date; and the photos that get overlays.
 
 Units are ordered by a hash of the seed and their key, so a split does not depend on the input order,
 and adding photos to a site moves few of those already placed.
@@ -8,18 +8,19 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Sequence
-from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 
-SPLITS = ("train", "val", "test")
-SplitBy = Literal["image", "observation"]
+from bimlabel_core.config.site import SPLITS, SplitBy, SplitSettings
+
+OVERLAYS_PER_OBSERVATION = 8
+"""How many photos of an observation get an overlay JPEG (dataset/overlays/<date>/)."""
 
 
 def assign_splits(image_keys: Sequence[str], groups: Sequence[str] | None = None,
-                  ratios: tuple[float, float, float] = (0.8, 0.1, 0.1), seed: int = 0,
-                  split_by: SplitBy = "image") -> dict[str, str]:
+                  ratios: tuple[float, float, float] = SplitSettings.ratios, seed: int = SplitSettings.seed,
+                  split_by: SplitBy = SplitSettings.split_by) -> dict[str, str]:
     """key -> "train" | "val" | "test", seeded and independent of the input order (keys sorted).
 
     split_by="image" splits images one by one (groups are ignored); "observation" keeps each group
@@ -34,8 +35,8 @@ def assign_splits(image_keys: Sequence[str], groups: Sequence[str] | None = None
 
 
 def split_indices(image_keys: Sequence[str], groups: Sequence[str] | None = None,
-                  ratios: tuple[float, float, float] = (0.8, 0.1, 0.1), seed: int = 0,
-                  split_by: SplitBy = "image") -> npt.NDArray[np.uint8]:
+                  ratios: tuple[float, float, float] = SplitSettings.ratios, seed: int = SplitSettings.seed,
+                  split_by: SplitBy = SplitSettings.split_by) -> npt.NDArray[np.uint8]:
     """assign_splits as one byte per image, in the keys' order: 0 train, 1 val, 2 test (SPLITS). For
     many images: about 50 bytes an image while it works, where the dict takes a few hundred."""
     ratios_f = tuple(float(r) for r in ratios)
@@ -97,11 +98,14 @@ def split_counts(n: int, ratios: tuple[float, float, float]) -> tuple[int, int, 
     return counts[0], counts[1], counts[2]
 
 
-def overlay_sample(image_keys: Sequence[str], n: int = 20, seed: int = 0) -> list[str]:
-    """A seeded, order-independent sample of n image keys (sorted) to draw overlays for."""
-    if n < 0:
-        raise ValueError(f"n must be >= 0, got {n}")
-    return sorted(sorted(set(image_keys), key=lambda k: (_hash(seed, k), k))[:n])
+def overlay_sample(image_names: Sequence[str], n: int = OVERLAYS_PER_OBSERVATION) -> set[str]:
+    """The photos of an observation that get an overlay: n of them evenly spread over `image_names` (in
+    the order given, the camera table's), every (len // n)-th from the first; all when there are at
+    most n."""
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    step = max(1, len(image_names) // n)
+    return set(image_names[::step][:n])
 
 
 def _hash(seed: int, unit: str) -> bytes:

@@ -29,8 +29,18 @@ from array import array
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
+from bimlabel_core.config.site import (
+    SPLITS,
+    DatasetConfig,
+    LabelSettings,
+    PhotoPlacement,
+    SegmentationFormat,
+    Site,
+    SplitBy,
+    SplitSettings,
+)
 from bimlabel_core.files.atomic_files import (
     replace_folder,
     temporary_name,
@@ -41,7 +51,6 @@ from bimlabel_core.files.digests import digest_of
 from bimlabel_core.files.output_names import check_photo_name, crop_prefix, label_png_name, overlay_name
 from bimlabel_core.labels.batch_summary import RECORDS_FILE, read_batch_summary
 
-SPLITS = ("train", "val", "test")
 INPUTS_FILE = "dataset-inputs.json"
 """In OUT/<name>/cache: the digest of the inputs of the dataset in place and the photos it holds."""
 DATASET_LAYOUT = 2
@@ -49,32 +58,39 @@ DATASET_LAYOUT = 2
 photo's whole file name, output_names); a dataset of another layout is rebuilt."""
 _CROP_KEY = re.compile(r"[0-9A-Za-z_-]{22}")
 """The key of a crop file after its photo's prefix: a GlobalId with '$' written as '-' (write_crops)."""
-PhotoMode = Literal["copy", "symlink"]
 
 
 @dataclass(frozen=True)
 class DatasetSettings:
-    """How labelled photos become the COCO dataset."""
+    """How labelled photos become the COCO dataset: the site file's [split], [labels] and [dataset]
+    settings the writer uses (:meth:`for_site`), defaults theirs."""
 
     categories: tuple[str, ...]
     """Label categories in id order (ids 1..n)."""
-    ratios: tuple[float, float, float] = (0.8, 0.1, 0.1)
+    ratios: tuple[float, float, float] = SplitSettings.ratios
     """Train, val and test shares (dataset.assign_splits)."""
-    split_by: str = "image"
+    split_by: SplitBy = SplitSettings.split_by
     """'image' or 'observation' (dataset.assign_splits)."""
-    seed: int = 0
+    seed: int = SplitSettings.seed
     """Seed of the split."""
-    segmentation_format: str = "rle"
+    segmentation_format: SegmentationFormat = LabelSettings.segmentation_format
     """'rle' or 'polygon' (coco.annotation_record)."""
-    photos: PhotoMode = "copy"
+    photos: PhotoPlacement = DatasetConfig.photos
     """How dataset/<split>/ holds the user's photos: "copy" (a file of its own; a copy-on-write clone
     where the file system has them, else a full copy) or "symlink" (an absolute link to the photo).
     Never a hard link: editing a dataset image must not edit the photo. Photos bimlabel fetched into
     its own cache (a manifest's images_in_cache) are hard-linked whatever this says."""
 
     def __post_init__(self) -> None:
-        if self.photos not in ("copy", "symlink"):
+        if self.photos not in get_args(PhotoPlacement):
             raise ValueError(f"[dataset] photos must be 'copy' or 'symlink', got {self.photos!r}")
+
+    @classmethod
+    def for_site(cls, site: Site, categories: tuple[str, ...], seed: int | None = None) -> DatasetSettings:
+        """The site's settings; `seed` (the command line's --seed) overrides [split] seed."""
+        return cls(categories=categories, ratios=site.split.ratios, split_by=site.split.split_by,
+                   seed=site.split.seed if seed is None else seed,
+                   segmentation_format=site.labels.segmentation_format, photos=site.dataset.photos)
 
 
 @dataclass(frozen=True)

@@ -85,8 +85,8 @@ def check_photo_decodes(path: str | Path) -> None:
     JPEG data: premature end of data segment", "... extraneous bytes before marker") and fills the
     rest with grey, and OpenCV then returns an image: here every such photo is corrupt, and so is
     one libjpeg cannot decode at all (no scan, a bad Huffman or quantisation table). The 1/8 decode
-    reads every Huffman code but skips most of the inverse DCT: ~60 ms for a 7.8 MB 20 MP JPEG, where
-    OpenCV's full decode takes ~220 ms (bench/decode_check). Other formats (PNG, TIFF, ...): OpenCV's
+    reads every Huffman code but skips most of the inverse DCT, so it costs a fraction of a full decode
+    (bench/decode_check.py measures it). Other formats (PNG, TIFF, ...): OpenCV's
     reduced greyscale decode, which refuses what libpng or libtiff refuse (a bad IDAT CRC or zlib
     stream, missing data); it decodes at full size first, so it costs about a full decode.
     """

@@ -1,7 +1,7 @@
 """Read one Parquet file into an Arrow table, without pyarrow.dataset.
 
-``pyarrow.parquet.read_table`` goes through ``pyarrow.dataset``. Its first import costs about 60 ms,
-a visible share of a short run that only reads small cached tables. A single file needs none of it.
+``pyarrow.parquet.read_table`` goes through ``pyarrow.dataset``, whose first import is a visible share
+of a short run that only reads small cached tables. A single file needs none of it.
 """
 
 from __future__ import annotations

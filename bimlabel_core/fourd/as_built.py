@@ -13,8 +13,6 @@ STATUSES: tuple[str, ...] = ("detected", "built", "not_built")
 labelled); `not_built`: absent (neither)."""
 
 
-
-
 def read_as_built_csv(path: str | os.PathLike) -> dict[str, str]:
     """GlobalId -> status from a contract `as_built.csv` (`GlobalId,status`, other columns allowed)."""
     out: dict[str, str] = {}

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from bimlabel_core.config.site import RegistrationSpec, RenderSettings
 from bimlabel_core.files.atomic_files import write_file_atomically
 
 
@@ -202,7 +203,7 @@ def _seen_from(pose, depth: np.ndarray | None, samples: np.ndarray, normals: np.
 
 
 def render_depth_maps(vertices_m: npt.ArrayLike, faces: npt.ArrayLike, face_element: npt.ArrayLike,
-                      poses: Sequence, backend: str = "numba") -> dict[str, np.ndarray]:
+                      poses: Sequence, backend: str = RenderSettings.backend) -> dict[str, np.ndarray]:
     """image name -> (height, width) float32 depth [m] of the mesh, drawn by a bimlabel renderer."""
     from bimlabel_core.render.base import Scene, get_renderer
 
@@ -237,19 +238,20 @@ def write_as_built_csv(result: AsBuiltResult, path: str | os.PathLike,
 
 
 SPARSE_SFM = DetectionSettings(threshold=0.02, not_built_below=0.001)
-"""Settings for a sparse SfM cloud (a few thousand points): measured on the demo site, built elements
-scored 0 to 0.22 (most above 0.02) and absent ones at most 0.003, so any clear share of matched samples
-confirms an element, and only a well-observed element with essentially no point is taken as absent."""
+"""Settings for a sparse SfM cloud (a few thousand points), where a built element has a small share of
+its samples matched and an absent one almost none: any clear share confirms an element, and only a
+well-observed element with essentially no point is taken as absent."""
 
 
-def detect_for_observation(model, reconstruction_dir, spec, base_dir, ifc_path, path: str | os.PathLike,
-                           max_views: int = 60, settings: DetectionSettings = SPARSE_SFM) -> Path:
+def detect_for_observation(model, reconstruction_dir, registration: RegistrationSpec, ifc_path,
+                           path: str | os.PathLike, max_views: int = 60,
+                           settings: DetectionSettings = SPARSE_SFM) -> Path:
     """Computed as-built status of one observation written to `path` (the contract's CSV plus scores):
-    the reconstruction's points in the BIM frame against the whole model, occlusion from depth maps of
-    up to `max_views` of its cameras (evenly chosen)."""
+    the reconstruction's points in the BIM frame (by the observation's `registration`) against the
+    whole model, occlusion from depth maps of up to `max_views` of its cameras (evenly chosen)."""
     from bimlabel_core.cameras.pose_registration import register_reconstruction
 
-    poses, _ = register_reconstruction(reconstruction_dir, spec, base_dir, ifc_path)
+    poses, _ = register_reconstruction(reconstruction_dir, registration, ifc_path)
     images = poses.images[::max(1, -(-len(poses.images) // max_views))]
     depth = render_depth_maps(model.vertices_m, model.faces, model.face_element, images)
     result = detect_as_built(model.vertices_m, model.faces, model.face_element, model.num_elements,

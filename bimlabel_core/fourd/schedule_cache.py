@@ -1,7 +1,7 @@
 """The site's schedule as Parquet in the cache, made again only when its source changed.
 
 A schedule.csv is cheap to read and is read every run. The 4D data of IFC files is not: finding it
-opens every file with ifcopenshell (0.4 s for a model of 100k triangles, plus the import), so the
+opens every file with ifcopenshell (and imports it), so the
 table made from them, or the finding that they hold none, is kept under the files' digest.
 """
 

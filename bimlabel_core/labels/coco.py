@@ -17,16 +17,16 @@ import shutil
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 from pycocotools import mask as mask_utils
 
+from bimlabel_core.config.site import LabelSettings, SegmentationFormat
 from bimlabel_core.files.atomic_files import temporary_name, write_bytes_atomically
 from bimlabel_core.labels.element_labels import ElementLabel, RleDict, convex_hull, extract_labels, polygons
 
-SegmentationFormat = Literal["rle", "polygon"]
 SUPERCATEGORY = "building_element"
 """The one supercategory of every label category."""
 DEFAULT_INFO: dict[str, Any] = {"description": "bimlabel: photos labelled from 4D BIM and COLMAP poses"}
@@ -64,10 +64,11 @@ class LabelFilter:
     occluded: an element that is clearly visible but unlabelled teaches a detector to miss it.
     """
 
-    min_visible_px: int = 64
-    """Fewest visible pixels (an 8 x 8 patch; Mask R-CNN's mask head predicts 28 x 28)."""
-    min_visib_fract: float = 0.0
-    """Smallest visible fraction of the full projection (bop_toolkit evaluates targets >= 0.1)."""
+    min_visible_px: int = LabelSettings.min_visible_px
+    """Fewest visible pixels ([labels] min_visible_px)."""
+    min_visib_fract: float = LabelSettings.min_visib_fract
+    """Smallest visible fraction of the full projection ([labels] min_visib_fract; bop_toolkit evaluates
+    targets >= 0.1)."""
     drop_zero_size_boxes: bool = True
     """Drop labels whose box has no width or height (Detectron2 rejects them)."""
 
@@ -114,7 +115,8 @@ def image_record(image_id: int, file_name: str, width: int, height: int, *, obse
 
 
 def annotation_record(label: ElementLabel, *, image_id: int, ann_id: int, category_id: int, ifc_guid: str,
-                      ifc_class: str, px_count_all: int, segmentation_format: SegmentationFormat = "rle",
+                      ifc_class: str, px_count_all: int,
+                      segmentation_format: SegmentationFormat = LabelSettings.segmentation_format,
                       amodal_rle: RleDict | npt.NDArray[np.bool_] | None = None,
                       amodal_bbox: Sequence[float] | None = None) -> dict[str, Any]:
     """One COCO annotation with the contract's fields, in this order:

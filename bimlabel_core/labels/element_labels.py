@@ -79,7 +79,7 @@ def _scan_runs(element_index):
 @numba.njit(cache=True, nogil=True)
 def _scan_strip(element_index, tile, x0, x1, cur, run_start, elem, start, end, n):
     # A column at a time strides through memory; copying the strip row by row (one cache line a row)
-    # into a column-major tile keeps both the reads and the scan sequential (about 4x faster).
+    # into a column-major tile keeps both the reads and the scan sequential.
     h = element_index.shape[0]
     for y in range(h):
         for j in range(x1 - x0):

@@ -11,26 +11,24 @@ records["failed"] with a reason naming it, and nothing is written for it; the ot
 from __future__ import annotations
 
 import json
-import queue
-import sys
-import threading
 from collections import deque
 from collections.abc import Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import AbstractContextManager, nullcontext
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
-from bimlabel_core.bim.model_cache import read_cached_model
 from bimlabel_core.files.atomic_files import write_folder_atomically
-from bimlabel_core.files.digests import file_digest
 from bimlabel_core.files.image_header import check_photo_decodes, image_size, read_photo
 from bimlabel_core.files.output_names import crop_prefix, label_png_name, overlay_name
 from bimlabel_core.files.parquet_tables import read_parquet
 from bimlabel_core.labels.batch_summary import RECORDS_FILE, SUMMARY_FILE, summary_bytes
 from bimlabel_core.labels.coco import LabelFilter
 from bimlabel_core.labels.element_labels import extract_labels
-from bimlabel_core.labels.label_job import LabelJob, posed_images_by_name
+from bimlabel_core.labels.label_job import LabelJob
+from bimlabel_core.labels.labelling_state import LabellingState
 from bimlabel_core.labels.photo_outputs import (
     instance_png_table,
     semantic_png_table,
@@ -38,86 +36,27 @@ from bimlabel_core.labels.photo_outputs import (
     write_label_pngs,
     write_overlay_jpg,
 )
-from bimlabel_core.render.base import Scene, file_priority, get_renderer
-from bimlabel_core.runtime.kernel_threads import photo_compute_slot
-from bimlabel_core.runtime.malloc_heap import release_free_heap
 from bimlabel_core.runtime.scratch_buffers import ScratchBuffers
 
 UNLABELLED_SEMANTIC = 255
 """Semantic PNG value of pixels showing an element that is there but not labelled (built but not
 confirmed, unmapped, or filtered out): an 'ignore' index for training, not background (0)."""
-
-
-_LOCK = threading.Lock()
-PHOTOS_IN_FLIGHT = 2
-"""Photos in flight per process, whatever the number of batch threads: two keep the cores busy (on two
-cores each renders on its own core; on more, one renders while the other writes its PNGs); more would
-only hold more full-size buffers (kernel_threads.photo_compute_slot)."""
-_SCRATCH = tuple(ScratchBuffers() for _ in range(PHOTOS_IN_FLIGHT))
-_PHOTO_SLOTS: queue.Queue[ScratchBuffers] = queue.Queue()
-for _scratch in _SCRATCH:
-    _PHOTO_SLOTS.put(_scratch)  # a photo in flight holds one; its buffers serve the next photo
-_DECODE_SLOT = threading.Lock()
-"""One photo decoded (overlay, crops) at a time per process: a 20 MP photo is 60 MB as pixels."""
 CHECKS_AHEAD = 2
 """Photos of a batch whose decode check is queued ahead of the one being labelled, on the batch's one
 check thread: the next photos are checked on another core while one renders."""
-_CHECK_SLOTS = threading.BoundedSemaphore(2)
-"""Decode checks running at once per process, whatever the number of batch threads: each holds a
-photo's file (~8 MB for a 20 MP JPEG), and for a PNG or TIFF its full-size grey pixels (20 MB)."""
-_MODELS: dict[str, object] = {}
-_RENDERERS: dict[tuple, object] = {}
 
 
-def release_photo_memory() -> None:
-    """Forget the models, renderers, camera ray tables and photo buffers this process keeps between
-    batches, and give the freed heap back: for when no batch is running and none is about to (after a
-    run's last batch, before the dataset is written). About 800 MB for a 20 MP distorted camera."""
-    with _LOCK:
-        _MODELS.clear()
-        _RENDERERS.clear()
-    for scratch in _SCRATCH:
-        scratch.clear()
-    zbuffer = sys.modules.get("bimlabel_core.render.numba_zbuffer")  # the backend that keeps ray tables
-    if zbuffer is not None:
-        zbuffer.forget_cameras()
-    release_free_heap()
-
-
-def _model(folder: str):
-    with _LOCK:
-        if folder not in _MODELS:
-            _MODELS[folder] = read_cached_model(Path(folder))
-        return _MODELS[folder]
-
-
-def _renderer(job: LabelJob, model, exists: np.ndarray, reversed_ties: bool = False):
-    """One renderer per (model, element states, backend, tie rule) in this process: per-observation
-    work (scene, camera ray grids) is done once, not per batch or photo. reversed_ties: the opposite
-    tie order, to find which pixels a tie decided (clash listing)."""
-    key = (job.model_folder, file_digest([job.states_path]), job.backend, job.tie_tolerance_m, job.prefer,
-           reversed_ties)
-    with _LOCK:
-        if key not in _RENDERERS:
-            if len(_RENDERERS) >= 6:
-                _RENDERERS.pop(next(iter(_RENDERERS)))
-            priority = file_priority(model, job.prefer)
-            scene = Scene.from_model(model, exists, priority=-priority if reversed_ties else priority,
-                                     tie_tolerance_m=job.tie_tolerance_m)
-            _RENDERERS[key] = get_renderer(job.backend, scene)
-        return _RENDERERS[key]
-
-
-def run_label_job(job: LabelJob, out_folder: Path) -> dict:
-    """Label the photos of `job` into out_folder (atomically); returns its records.json content."""
-    model = _model(job.model_folder)
+def run_label_job(job: LabelJob, out_folder: Path, state: LabellingState) -> dict:
+    """Label the photos of `job` into out_folder (atomically); returns its records.json content.
+    state: what the process keeps between batches (its models, renderers, photo buffers and slots)."""
+    model = state.model(job.model_folder)
     states = read_parquet(job.states_path)
     exists = np.asarray(states.column("exists").to_numpy(zero_copy_only=False), bool)
     labelled = np.asarray(states.column("labelled").to_numpy(zero_copy_only=False), bool)
     if len(exists) != model.num_elements:
         raise ValueError(f"{job.states_path}: {len(exists)} element states for {model.num_elements} elements")
-    renderer = _renderer(job, model, exists)
-    poses = posed_images_by_name(job.cameras_path)
+    renderer = state.renderer(job, model, exists)
+    poses = state.posed_images(job.cameras_path)
     category_of = model.column("category")
     category_id = np.array([job.categories.index(c) + 1 if c in job.categories else 0 for c in category_of],
                            np.int64)
@@ -130,18 +69,16 @@ def run_label_job(job: LabelJob, out_folder: Path) -> dict:
     def write(tmp: Path) -> None:
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="decode-check")
         try:
-            checks = decode_checks(pool, [Path(job.images_dir) / name for name in job.image_names], CHECKS_AHEAD)
+            checks = decode_checks(pool, [Path(job.images_dir) / name for name in job.image_names], CHECKS_AHEAD,
+                                   state.check_slots)
             for name, decodes in zip(job.image_names, checks, strict=True):
-                scratch = _PHOTO_SLOTS.get()
-                try:
-                    records["images"].append(_label_one(job, name, poses, renderer, labelled, semantic_table,
-                                                        category_of, guid, ifc_class, label_filter, tmp, scratch,
-                                                        decodes))
-                except ValueError as exc:
-                    records["failed"].append([name, str(exc)])
-                finally:
-                    _PHOTO_SLOTS.put(scratch)
-                    release_free_heap()  # what the photo's buffers left free in the heap (malloc_heap)
+                with state.photo_slot() as scratch:
+                    try:
+                        records["images"].append(_label_one(job, name, poses, renderer, labelled, semantic_table,
+                                                            category_of, guid, ifc_class, label_filter, tmp,
+                                                            state, scratch, decodes))
+                    except ValueError as exc:
+                        records["failed"].append([name, str(exc)])
         finally:
             pool.shutdown(wait=True, cancel_futures=True)  # a batch that stopped early: its queued checks
         (tmp / RECORDS_FILE).write_text(json.dumps(records, sort_keys=True, separators=(",", ":")))
@@ -151,21 +88,24 @@ def run_label_job(job: LabelJob, out_folder: Path) -> dict:
     return records
 
 
-def decode_checks(pool: ThreadPoolExecutor, photos: Iterable[Path], ahead: int) -> Iterator[Future[None]]:
+def decode_checks(pool: ThreadPoolExecutor, photos: Iterable[Path], ahead: int,
+                  slots: AbstractContextManager | None = None) -> Iterator[Future[None]]:
     """Per photo, in order, the future of its decode check (image_header.check_photo_decodes), each put
     on `pool` `ahead` photos before it is handed out: a consumer that waits for one photo's result finds
-    the next ones already queued. Its result raises the check's ValueError."""
+    the next ones already queued. Its result raises the check's ValueError. slots: held by each check
+    while it runs (LabellingState.check_slots bounds the checks of all batches at once); None: no bound."""
+    check = partial(_check_decodes, slots=nullcontext() if slots is None else slots)
     pending: deque[Future[None]] = deque()
     for photo in photos:
-        pending.append(pool.submit(_check_decodes, photo))
+        pending.append(pool.submit(check, photo))
         if len(pending) > ahead:
             yield pending.popleft()
     while pending:
         yield pending.popleft()
 
 
-def _check_decodes(photo: Path) -> None:
-    with _CHECK_SLOTS:
+def _check_decodes(photo: Path, slots: AbstractContextManager) -> None:
+    with slots:
         check_photo_decodes(photo)
 
 
@@ -181,7 +121,8 @@ def _decorate(job, name, photo, kept, chosen, category_of, guid, tmp: Path) -> N
 
 
 def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of, guid, ifc_class,
-               label_filter, tmp: Path, scratch: ScratchBuffers, decodes: Future[None]) -> dict:
+               label_filter, tmp: Path, state: LabellingState, scratch: ScratchBuffers,
+               decodes: Future[None]) -> dict:
     """One photo's record, its label PNGs written; ValueError naming it when it cannot be labelled.
     decodes: the photo's decode check, waited for after the render and before anything is written."""
     if name not in poses:
@@ -193,7 +134,7 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
     if (width, height) != (pose.camera.width, pose.camera.height):
         raise ValueError(f"{photo}: the photo is {width} x {height} px but its camera is "
                          f"{pose.camera.width} x {pose.camera.height} px")
-    with photo_compute_slot():
+    with state.compute_slots.slot():
         index = renderer.render(pose.camera, pose.cam_from_world, scratch, with_depth=False).element_index
         labels = extract_labels(index)
         visible_px = {e: label.area_px for e, label in labels.items()}  # every element in the buffer
@@ -213,19 +154,19 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
     chosen = [labels[e] for e in kept]
     ties = []
     if name in job.overlay_names:  # the sample photos also list the pixels a depth tie decided
-        model = _model(job.model_folder)
+        model = state.model(job.model_folder)
         states = read_parquet(job.states_path)
         exists = np.asarray(states.column("exists").to_numpy(zero_copy_only=False), bool)
-        with photo_compute_slot():
-            other = _renderer(job, model, exists, reversed_ties=True).render(pose.camera, pose.cam_from_world,
-                                                                             with_depth=False)
+        with state.compute_slots.slot():
+            other = state.renderer(job, model, exists, reversed_ties=True).render(pose.camera, pose.cam_from_world,
+                                                                                  with_depth=False)
         differ = index != other.element_index
         pairs, counts = np.unique(np.stack([index[differ], other.element_index[differ]]),
                                   axis=1, return_counts=True)
         del other, differ
         ties = [[guid[a], guid[b], int(n)] for (a, b), n in zip(pairs.T, counts, strict=True) if a >= 0 and b >= 0]
     if name in job.overlay_names or job.crops:
-        with _DECODE_SLOT:
+        with state.decode_slot:
             _decorate(job, name, photo, kept, chosen, category_of, guid, tmp)
     return {
         "name": name, "width": width, "height": height,

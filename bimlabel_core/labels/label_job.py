@@ -4,13 +4,13 @@ its heavy imports: a rerun that finds every batch cached never loads them."""
 
 from __future__ import annotations
 
-import threading
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from bimlabel_core.cameras.poses import read_camera_table
+from bimlabel_core.config.site import LabelSettings, RenderSettings
 from bimlabel_core.files.digests import digest_of, file_digest
-from bimlabel_core.render.base import DEFAULT_AMODAL_MARGIN, TIE_TOLERANCE_M
+from bimlabel_core.render.base import DEFAULT_AMODAL_MARGIN
 
 BATCH_VERSION = 2
 """Bump when what a batch folder holds changes (2: files named by the whole photo name, every photo
@@ -22,7 +22,7 @@ class LabelJob:
     """One batch: which photos, from which model, poses and element states, with which settings."""
 
     model_folder: str
-    """Cached model folder (cache.model_cache_folder): its name is a hash of the IFC files."""
+    """Cached model folder (bim.model_cache.model_cache_folder): its name is a hash of the IFC files."""
     states_path: str
     """Parquet with per-element `exists` and `labelled`, rows in element order."""
     cameras_path: str
@@ -33,26 +33,36 @@ class LabelJob:
     site: str
     categories: tuple[str, ...]
     """Label categories in id order (COCO id = position + 1)."""
-    backend: str = "numba"
-    min_visible_px: int = 100
-    min_visib_fract: float = 0.0
+    backend: str = RenderSettings.backend
+    """Renderer backend by name ([render] backend, or the command line's --backend)."""
+    min_visible_px: int = LabelSettings.min_visible_px
+    """[labels] min_visible_px: fewer visible pixels, no label."""
+    min_visib_fract: float = LabelSettings.min_visib_fract
+    """[labels] min_visib_fract: a smaller visible share of the full silhouette, no label."""
     amodal_margin: float = DEFAULT_AMODAL_MARGIN
-    tie_tolerance_m: float = TIE_TOLERANCE_M
-    prefer: tuple[str, ...] = ()
-    """IFC files whose elements win depth ties first (render.file_priority)."""
+    """Canvas margin of the full silhouettes, a fraction of the image size on each side."""
+    tie_tolerance_m: float = RenderSettings.tie_tolerance_m
+    """[render] tie_tolerance_m: surfaces this close along a ray are a tie, metres."""
+    prefer: tuple[str, ...] = RenderSettings.prefer
+    """[render] prefer: IFC files whose elements win depth ties first (render.file_priority)."""
     overlay_names: tuple[str, ...] = ()
     """Photos of this batch that also get an overlay JPEG (the only ones decoded, with crops)."""
-    crops: bool = False
-    """Write a classification crop per label (decodes every photo)."""
+    crops: bool = LabelSettings.crops
+    """[labels] crops: write a classification crop per label (decodes every photo)."""
     crop_margin: float = 0.1
+    """Margin around a label's box in its crop, a fraction of the box's size."""
     photo_versions: tuple[tuple[str, str], ...] = ()
     """(photo name, "size:modified time" as listed) of the batch's photos: a photo replaced in its
     folder (or on the server) labels its batch again (its decode check, overlay and crops)."""
 
+    camera_rows: tuple[CameraRow, ...] = ()
+    """The rows of the batch's photos in the camera table (camera_rows_by_name), in the table's order:
+    part of the cache key, so that a changed pose or lens labels the batch again."""
+
     def cache_key(self) -> str:
         """Hash of everything the output depends on (file contents, not their paths or mtimes)."""
         fields = asdict(self)
-        for name in ("states_path", "cameras_path", "images_dir", "model_folder"):
+        for name in ("states_path", "cameras_path", "images_dir", "model_folder", "camera_rows"):
             fields.pop(name)
         return digest_of({
             "version": BATCH_VERSION, "fields": fields, "model": Path(self.model_folder).name,
@@ -63,40 +73,26 @@ class LabelJob:
         """Where this batch's output lives in the cache: named by its cache key."""
         return Path(batches_dir) / self.cache_key()[:32]
 
-    def _camera_rows(self) -> list:
-        wanted = set(self.image_names)
-        return [row for name, row in _camera_rows_by_name(self.cameras_path).items() if name in wanted]
+    def _camera_rows(self) -> list[CameraRow]:
+        by_name = {row[0]: row for row in self.camera_rows}
+        rows = [by_name[name] for name in self.image_names if name in by_name]
+        missing = set(self.image_names) - set(by_name)
+        if missing:
+            raise ValueError(f"{self.cameras_path}: the batch's job has no camera row for "
+                             f"{', '.join(sorted(missing))}")
+        return rows
 
 
-_CAMERA_TABLES: dict[tuple, tuple[dict, dict[str, list]]] = {}
+CameraRow = tuple[str, str, int, int, tuple[float, ...], tuple[tuple[float, ...], ...]]
+"""A photo's row of a camera table as plain values: (name, model, width, height, params, cam_from_world)."""
 
 
-def posed_images_by_name(cameras_path: str) -> dict:
-    """Every photo's PosedImage of a camera table, read once per process for all the batches of an
-    observation (keyed by the file's identity, so a rewritten table is read again)."""
-    return _camera_table(cameras_path)[0]
-
-
-def _camera_rows_by_name(cameras_path: str) -> dict[str, list]:
-    """The rows of posed_images_by_name as plain values (what a batch's cache key holds)."""
-    return _camera_table(cameras_path)[1]
-
-
-def _camera_table(cameras_path: str) -> tuple[dict, dict[str, list]]:
-    stat = Path(cameras_path).stat()
-    key = (str(cameras_path), stat.st_mtime_ns, stat.st_size, stat.st_ino)
-    with _LOCK:
-        table = _CAMERA_TABLES.get(key)
-    if table is None:
-        posed = {p.name: p for p in read_camera_table(cameras_path)}
-        rows = {name: [p.name, p.camera.model, p.camera.width, p.camera.height, p.camera.params.tolist(),
-                       p.cam_from_world.tolist()] for name, p in posed.items()}
-        table = posed, rows
-        with _LOCK:
-            if len(_CAMERA_TABLES) >= 8:
-                _CAMERA_TABLES.pop(next(iter(_CAMERA_TABLES)))
-            _CAMERA_TABLES[key] = table
-    return table
-
-
-_LOCK = threading.Lock()
+def camera_rows_by_name(cameras_path: str | Path) -> dict[str, CameraRow]:
+    """Every photo's row of a camera table (poses.write_camera_table), in the table's order, as plain
+    values: what a batch's cache key holds of its poses. The planner reads a table once per observation."""
+    rows = {}
+    for posed in read_camera_table(cameras_path):
+        camera = posed.camera
+        rows[posed.name] = (posed.name, camera.model, camera.width, camera.height, tuple(camera.params.tolist()),
+                            tuple(tuple(row) for row in posed.cam_from_world.tolist()))
+    return rows

@@ -6,9 +6,8 @@ filter (all zero bytes), any other with Sub, so a run of equal values becomes a 
 The zlib stream is made of deflate blocks of literals and distance-1 matches (what zlib's Z_RLE
 strategy finds), found here from the runs of equal elements, so a row costs its runs, not its
 bytes; each block has its own Huffman code, as zlib's. The Adler-32 sum is advanced a run at a time.
-A 20 MP photo's two PNGs took 0.13-0.22 s with OpenCV (libpng, zlib's RLE strategy) after a 33 ms
-lookup pass into two full-frame value images (60 MB); here both come from one pass over the element
-indices, in about 30 ms (bench/label_png.py).
+A photo's PNGs (semantic and instance) come from one pass over its element indices (bench/label_png.py
+times it beside OpenCV's encoder).
 
 Any PNG decoder reads the result (grayscale, 8 or 16 bits, 16-bit samples big-endian as PNG stores
 them); its bytes depend only on the element indices and the table, so the same labels give the same

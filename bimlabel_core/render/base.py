@@ -4,11 +4,14 @@ A pixel belongs to the element hit first by the ray through its centre (COLMAP c
 of the top-left pixel is (0.5, 0.5)) under the camera's own lens model. Backends are chosen by name and
 imported only when chosen: `numba` (the default, an exact z-buffer on the CPU), `opengl` (moderngl on EGL:
 undistorted pinhole tiles rasterised, then every pixel resolved on its true ray) and `reference` (one
-Embree ray per pixel), the truth the others are tested against.
+Embree ray per pixel), the truth the others are tested against. A backend whose renderers keep tables
+per camera (the numba backend's ray tables) offers a `CameraTables` class in its module: renderers of
+several scenes may share one (camera_tables_for), so that each camera's tables are built once.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -17,18 +20,18 @@ import numpy as np
 import numpy.typing as npt
 
 from bimlabel_core.cameras.camera_models import Camera, unsupported_for_rendering
+from bimlabel_core.config.site import RenderSettings
 from bimlabel_core.render import BACKENDS
 from bimlabel_core.runtime.scratch_buffers import ScratchBuffers
 
 NEAR_M = 1e-4
 """Surfaces closer to the camera centre than this (z, metres) are not drawn."""
-TIE_TOLERANCE_M = 0.001
+TIE_TOLERANCE_M = RenderSettings.tie_tolerance_m
 """Surfaces along one ray within this depth of the nearest (coincident faces of elements modelled twice,
 as in federated models) are a tie: the element of best (lowest) priority wins, so the label cannot
-flip between them under a tiny pose change."""
+flip between them under a tiny pose change. Metres; the site file's default ([render] tie_tolerance_m)."""
 DEFAULT_AMODAL_MARGIN = 1.0
 """Canvas margin for full silhouettes, as a fraction of the image size on each side (bop_toolkit: 1.0)."""
-
 
 
 @dataclass(frozen=True)
@@ -134,16 +137,34 @@ def file_priority(model, prefer: tuple[str, ...] = ()) -> npt.NDArray[np.int32]:
     return (files * model.num_elements + np.arange(model.num_elements)).astype(np.int32)
 
 
-def get_renderer(name: str, scene: Scene) -> Renderer:
-    """The backend called `name`, prepared for `scene`; its module is imported only now."""
+def get_renderer(name: str, scene: Scene, camera_tables: object | None = None) -> Renderer:
+    """The backend called `name`, prepared for `scene`; its module is imported only now. camera_tables:
+    per-camera tables to share with other renderers of the backend (camera_tables_for), or None for the
+    renderer's own."""
+    _, class_name = BACKENDS[_check_backend(name)].split(":")
+    backend = getattr(_backend_module(name), class_name)
+    return backend(scene) if camera_tables is None else backend(scene, camera_tables=camera_tables)
+
+
+def camera_tables_for(name: str) -> object | None:
+    """A new, empty store of per-camera tables that renderers of backend `name` can share (its module's
+    `CameraTables`, with a `clear()` method), or None when the backend keeps none."""
+    tables = getattr(_backend_module(name), "CameraTables", None)
+    return None if tables is None else tables()
+
+
+def _check_backend(name: str) -> str:
     if name not in BACKENDS:
         raise ValueError(f"renderer backend {name!r} is not known (choose from {', '.join(BACKENDS)})")
-    module_name, class_name = BACKENDS[name].split(":")
+    return name
+
+
+def _backend_module(name: str):
+    """The module of backend `name`, imported now; ValueError when a package it needs is missing."""
     try:
-        module = importlib.import_module(module_name)
+        return importlib.import_module(BACKENDS[_check_backend(name)].split(":")[0])
     except ImportError as exc:
         raise ValueError(f"renderer backend {name!r} needs a package that is missing: {exc}") from None
-    return getattr(module, class_name)(scene)
 
 
 def check_renderable(camera: Camera) -> None:
@@ -171,34 +192,31 @@ def pose_matrix(cam_from_world: npt.ArrayLike) -> npt.NDArray[np.float64]:
 
 def visible_counts(element_index: npt.NDArray[np.int32]) -> dict[int, int]:
     """element -> pixel count of an index buffer (one parallel histogram pass, no sort)."""
-    counts = _histogram(np.ascontiguousarray(element_index).reshape(-1))
+    counts = _histogram_kernel()(np.ascontiguousarray(element_index).reshape(-1))
     ids = np.flatnonzero(counts)
     return {int(i): int(counts[i]) for i in ids}
 
 
-def _histogram(values):
+@functools.cache
+def _histogram_kernel():
+    """The histogram kernel of visible_counts, made on first use: this module imports numba only when
+    pixels are counted."""
     import numba
 
     from bimlabel_core.runtime.kernel_threads import two_way_kernel
 
-    global _HISTOGRAM
-    if _HISTOGRAM is None:
-        @two_way_kernel(cache=True)
-        def histogram(values):
-            top = -1
-            for v in values:
-                top = max(top, v)
-            chunks = 16
-            partial = np.zeros((chunks, top + 1), np.int64)
-            n = values.shape[0]
-            for k in numba.prange(chunks):
-                for i in range(k * n // chunks, (k + 1) * n // chunks):
-                    if values[i] >= 0:
-                        partial[k, values[i]] += 1
-            return partial.sum(axis=0)
+    @two_way_kernel(cache=True)
+    def histogram(values):
+        top = -1
+        for v in values:
+            top = max(top, v)
+        chunks = 16
+        partial = np.zeros((chunks, top + 1), np.int64)
+        n = values.shape[0]
+        for k in numba.prange(chunks):
+            for i in range(k * n // chunks, (k + 1) * n // chunks):
+                if values[i] >= 0:
+                    partial[k, values[i]] += 1
+        return partial.sum(axis=0)
 
-        _HISTOGRAM = histogram
-    return _HISTOGRAM(values)
-
-
-_HISTOGRAM = None
+    return histogram

@@ -1,4 +1,4 @@
-"""Per-camera work kept between photos: a small least-recently-used cache, safe across threads."""
+"""Per-camera work a renderer keeps between photos: a small least-recently-used cache, safe across threads."""
 
 from __future__ import annotations
 
@@ -32,3 +32,7 @@ class CameraCache:
     def clear(self) -> None:
         with self._lock:
             self._entries.clear()
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._entries)

@@ -154,7 +154,8 @@ void main() {
 
 _LOCK = threading.RLock()
 _STATE = {"pid": None, "ctx": None, "depth": 0, "pending": []}
-_PROGRAMS: dict[int, dict] = {}
+"""The process's one EGL context (made again in a child after a fork), how deeply current_context blocks
+nest in the thread holding it, and the GL objects queued for release (release_later)."""
 
 
 def shared_context():
@@ -168,7 +169,6 @@ def shared_context():
                 reason = " ".join(str(exc).split()) or type(exc).__name__
                 raise ValueError(f"renderer backend 'opengl' has no OpenGL 4.3 EGL context: {reason}") from None
             _STATE.update(pid=os.getpid(), ctx=ctx, depth=0, pending=[])
-            _PROGRAMS.clear()
         return _STATE["ctx"]
 
 
@@ -203,14 +203,13 @@ def release_later(objects: list) -> None:
     objects.clear()
 
 
-def programs(ctx) -> dict:
-    """The programs (nearest, ties, edges, silhouette), compiled once per context."""
-    if id(ctx) not in _PROGRAMS:
-        made = {name: ctx.program(vertex_shader=_VERTEX, fragment_shader=source)
-                for name, source in (("nearest", _NEAREST), ("ties", _TIES), ("silhouette", _SILHOUETTE))}
-        made["edges"] = ctx.program(vertex_shader=_VERTEX, geometry_shader=_THIN_EDGES, fragment_shader=_EDGES)
-        _PROGRAMS[id(ctx)] = made
-    return _PROGRAMS[id(ctx)]
+def compile_programs(ctx) -> dict:
+    """The programs (nearest, ties, edges, silhouette), compiled in ctx (current): each renderer compiles
+    its own, and releases them with its other GL objects."""
+    made = {name: ctx.program(vertex_shader=_VERTEX, fragment_shader=source)
+            for name, source in (("nearest", _NEAREST), ("ties", _TIES), ("silhouette", _SILHOUETTE))}
+    made["edges"] = ctx.program(vertex_shader=_VERTEX, geometry_shader=_THIN_EDGES, fragment_shader=_EDGES)
+    return made
 
 
 def clip_from_view(fx: float, fy: float, cx: float, cy: float, width: int, height: int, near_m: float,

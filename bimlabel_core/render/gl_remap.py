@@ -1,7 +1,7 @@
 """From rasterised texels to pixels: every pixel's element and depth along its own ray.
 
-A tile of the `opengl` backend holds four face buffers (gl_programs): the nearest face of every texel
-(pass A), the face that wins it under the tie rule (pass B), the edges of thin faces in front (pass C)
+A tile of the `opengl` backend holds four face buffers (gl_programs, TileBuffers): the nearest face of every
+texel (pass A), the face that wins it under the tie rule (pass B), the edges of thin faces in front (pass C)
 and an element that may take the tie a texel away (near ties). A pixel samples the tile along its true
 ray (gl_layout has the coordinates). Where the texels of its window (the 2 x 2 around the ray; the
 pixel's own texel when every pixel ray is a texel centre) show one element in passes A and B and no
@@ -16,17 +16,84 @@ The ray-face test is the numba backend's (numba_zbuffer._setup_triangles once pe
 (x, y, 1) is inside a face when its three edge functions are >= 0, the camera-frame depth is
 z = det / (their sum), and hits nearer than `near` do not count. Faces are also boxed in blocks of
 BLOCK consecutive faces, so a pixel skips most of a large element's faces at once.
+
+resolve_tile takes its inputs as records (NamedTuples, each one argument): TileGrid, TileBuffers, RayFaces
+and ElementTies.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numba
 import numpy as np
+import numpy.typing as npt
 
 from bimlabel_core.render.numba_zbuffer import cone_depth
 
 BLOCK = 8
 """Consecutive faces per block box."""
+
+
+class TileGrid(NamedTuple):
+    """Where a tile's texels lie (gl_layout.Tile): texel (i, j) has its centre at window (i + 0.5, j + 0.5),
+    the window coordinates of a view point (X, Y, Z) being (fx X/Z + cx, fy Y/Z + cy)."""
+
+    view_from_cam: npt.NDArray[np.float64]
+    """(3, 3) float64 rotation from the camera frame to the tile's view (gl_layout.VIEW_FROM_CAM)."""
+    fx: float
+    """Texels per unit of the view's X/Z."""
+    fy: float
+    """Texels per unit of the view's Y/Z."""
+    cx: float
+    """Window x of the view's axis, texels."""
+    cy: float
+    """Window y of the view's axis, texels."""
+    aligned: bool
+    """Every pixel ray is a texel centre (an undistorted camera): the pixel's own texel decides where it
+    is not mixed, else the 2 x 2 texels around the ray do."""
+
+
+class TileBuffers(NamedTuple):
+    """The face buffers of one drawn tile (opengl._draw_tile): (height, width) int32 face per texel,
+    negative where none."""
+
+    nearest: npt.NDArray[np.int32]
+    """Pass A: the nearest face."""
+    ties: npt.NDArray[np.int32]
+    """Pass B: the face that wins under the tie rule."""
+    edges: npt.NDArray[np.int32]
+    """Pass C: an edge of a thin face in front of pass A's surface."""
+    near_ties: npt.NDArray[np.int32]
+    """A face of the element that may take the tie a texel away."""
+
+
+class RayFaces(NamedTuple):
+    """The photo's faces as the ray test reads them, in its camera frame."""
+
+    tri: npt.NDArray[np.float64]
+    """(m, 11) float64 edge functions, det and nearest z per face (numba_zbuffer._setup_triangles)."""
+    bbox: npt.NDArray[np.float64]
+    """(m, 4) float64 normalised-plane box (xmin, xmax, ymin, ymax) of each face's part in front."""
+    blocks: npt.NDArray[np.float64]
+    """(ceil(m / BLOCK), 4) float64 union of the boxes of each block of BLOCK faces (block_boxes)."""
+
+
+class ElementTies(NamedTuple):
+    """Each element's faces, and the reference backend's tie rule between elements."""
+
+    first_face: npt.NDArray[np.int64]
+    """(n_elements,) int64 first face of each element."""
+    end_face: npt.NDArray[np.int64]
+    """(n_elements,) int64 end (exclusive) of each element's faces."""
+    face_element: npt.NDArray[np.int32]
+    """(m,) int32 element of every face."""
+    priority: npt.NDArray[np.int32]
+    """(n_elements,) int32 tie rank per element, lower wins."""
+    tie_m: float
+    """Tie tolerance, metres of camera z."""
+    near: float
+    """Nearest camera z drawn, metres."""
 
 
 @numba.njit(cache=True, parallel=True)
@@ -72,8 +139,9 @@ def _element(face, face_element):
 
 
 @numba.njit(cache=True)
-def _nearest_hit(tri, bbox, blocks, first, end, x, y, near):
-    """Nearest hit depth [m] of the ray (x, y, 1) on the faces [first, end) (inf: none)."""
+def _nearest_hit(faces, first, end, x, y, near):
+    """Nearest hit depth [m] of the ray (x, y, 1) on the RayFaces [first, end) (inf: none)."""
+    tri, bbox, blocks = faces
     nearest = np.inf
     for b in range(first // BLOCK, -(-end // BLOCK)):
         if _in_box(blocks, b, x, y):
@@ -83,15 +151,18 @@ def _nearest_hit(tri, bbox, blocks, first, end, x, y, near):
 
 
 @numba.njit(cache=True)
-def _resolve_exactly(x, y, face_a, face_b, face_c, face_d, jlo, jhi, ilo, ihi, tri, bbox, blocks, el_first, el_end,
-                     face_element, priority, tie_m, near, seen, seen_z):
+def _resolve_exactly(x, y, buffers, window, faces, elements, seen, seen_z):
     """(element, z) of the ray (x, y, 1) among all faces of the elements seen in the texels
-    [jlo, jhi) x [ilo, ihi) of the four buffers: the best priority among the elements whose nearest hit
-    is within tie_m of the nearest of all, then the nearest. seen, seen_z: scratch (>= 4 * texels)."""
+    window = (jlo, jhi, ilo, ihi), [jlo, jhi) x [ilo, ihi), of the four TileBuffers: the best priority
+    among the elements whose nearest hit is within tie_m of the nearest of all, then the nearest.
+    seen, seen_z: scratch (>= 4 * texels)."""
+    jlo, jhi, ilo, ihi = window
+    nearest, ties, edges, near_ties = buffers
+    first_face, end_face, face_element, priority, tie_m, near = elements
     n_seen = 0
     for jj in range(jlo, jhi):
         for ii in range(ilo, ihi):
-            for f in (face_a[jj, ii], face_b[jj, ii], face_c[jj, ii], face_d[jj, ii]):
+            for f in (nearest[jj, ii], ties[jj, ii], edges[jj, ii], near_ties[jj, ii]):
                 e = _element(f, face_element)
                 if e < 0:
                     continue
@@ -107,7 +178,7 @@ def _resolve_exactly(x, y, face_a, face_b, face_c, face_d, jlo, jhi, ilo, ihi, t
     winner, winner_z = -1, np.inf
     for k in range(n_seen):  # each element's nearest hit
         e = seen[k]
-        seen_z[k] = _nearest_hit(tri, bbox, blocks, el_first[e], el_end[e], x, y, near)
+        seen_z[k] = _nearest_hit(faces, first_face[e], end_face[e], x, y, near)
         nearest = min(nearest, seen_z[k])
     if nearest == np.inf:
         return winner, winner_z
@@ -120,35 +191,47 @@ def _resolve_exactly(x, y, face_a, face_b, face_c, face_d, jlo, jhi, ilo, ihi, t
 
 
 @numba.njit(cache=True, inline="always")
-def _window_element(face_a, face_b, face_c, face_d, face_element, j0, i0, span):
+def _window_element(nearest, ties, edges, near_ties, face_element, j0, i0, span):
     """The element e (-1: none) that every texel of the window [j0, j0 + span) x [i0, i0 + span) shows in
     passes A and B, with no other element's face in pass C or among the near ties; -2: mixed."""
-    e = _element(face_b[j0, i0], face_element)
+    e = _element(ties[j0, i0], face_element)
     for jj in range(j0, j0 + span):
         for ii in range(i0, i0 + span):
-            if _element(face_b[jj, ii], face_element) != e or _element(face_a[jj, ii], face_element) != e:
+            if _element(ties[jj, ii], face_element) != e or _element(nearest[jj, ii], face_element) != e:
                 return -2
-            c, d = _element(face_c[jj, ii], face_element), _element(face_d[jj, ii], face_element)
+            c, d = _element(edges[jj, ii], face_element), _element(near_ties[jj, ii], face_element)
             if (c >= 0 and c != e) or (d >= 0 and d != e):
                 return -2
     return e
 
 
-@numba.njit(cache=True, parallel=True)
-def resolve_tile(pixels, rays, rot, fx, fy, cx, cy, aligned, face_a, face_b, face_c, face_d, tri, bbox, blocks,
-                 el_first, el_end, face_element, priority, tie_m, near, index, depth):
-    """Write index[p] (element, int32) and depth[p] (camera z, float32) for the flat pixel indices p in
-    `pixels` from the tile's face buffers face_a, face_b, face_c, face_d (height, width) int32 (negative:
-    none; see opengl._draw_tile).
+@numba.njit(cache=True, inline="always")
+def _window_hit(tri, bbox, ties, edges, face_element, e, j0, i0, span, x, y, near):
+    """Nearest depth at which a face of element e seen near the ray (passes B and C, one texel around the
+    window) contains the ray; inf when none does."""
+    z, tested = np.inf, -1
+    th, tw = ties.shape
+    for jj in range(max(j0 - 1, 0), min(j0 + span + 1, th)):
+        for ii in range(max(i0 - 1, 0), min(i0 + span + 1, tw)):
+            for f in (ties[jj, ii], edges[jj, ii]):
+                if f >= 0 and f != tested and face_element[f] == e:  # mostly one face: test it once
+                    z, tested = min(z, _hit(tri, bbox, f, x, y, near)), f
+    return z
 
-    rays (n, 2) float32 are the pixels' normalised rays (x/z, y/z); rot (3, 3) is the tile's
-    view_from_cam and fx, fy, cx, cy its texel grid (gl_layout.Tile); aligned: every pixel ray is a
-    texel centre (an undistorted camera), so the pixel's own texel decides where it is not mixed, else
-    the 2 x 2 texels around the ray do. tri, bbox are the faces' edge functions and boxes in this
-    photo's camera frame, blocks their block boxes; el_first, el_end each element's faces. Returns how
-    many pixels were resolved exactly.
+
+@numba.njit(cache=True, parallel=True)
+def resolve_tile(pixels, rays, grid, buffers, faces, elements, index, depth):
+    """Write index[p] (element, int32) and depth[p] (camera z, float32) for the flat pixel indices p in
+    `pixels` from the TileBuffers of the tile whose TileGrid is `grid`.
+
+    rays (n, 2) float32 are the pixels' normalised rays (x/z, y/z); faces are the RayFaces of this photo,
+    elements the ElementTies of the scene. Returns how many pixels were resolved exactly.
     """
-    th, tw = face_b.shape
+    rot, fx, fy, cx, cy, aligned = grid
+    nearest, ties, edges, near_ties = buffers
+    tri, bbox = faces.tri, faces.bbox
+    face_element, near = elements.face_element, elements.near
+    th, tw = ties.shape
     span = 1 if aligned else 2
     n = pixels.shape[0]
     chunks = min(n, 256)
@@ -166,32 +249,17 @@ def resolve_tile(pixels, rays, rot, fx, fy, cx, cy, aligned, face_a, face_b, fac
                 u, w = u + 0.5, w + 0.5  # round, not floor: the pixel's own texel
             i0 = min(max(np.int64(np.floor(u)), 0), tw - span)
             j0 = min(max(np.int64(np.floor(w)), 0), th - span)
-            e = _window_element(face_a, face_b, face_c, face_d, face_element, j0, i0, span)
+            e = _window_element(nearest, ties, edges, near_ties, face_element, j0, i0, span)
             if e == -1:
                 continue
             if e >= 0:
-                z = _window_hit(tri, bbox, face_b, face_c, face_element, e, j0, i0, span, x, y, near)
+                z = _window_hit(tri, bbox, ties, edges, face_element, e, j0, i0, span, x, y, near)
                 if z < np.inf:
                     index[p], depth[p] = e, z
                     continue
             exact[chunk] += 1
-            winner, z = _resolve_exactly(x, y, face_a, face_b, face_c, face_d, max(j0 - 1, 0),
-                                         min(j0 + span + 1, th), max(i0 - 1, 0), min(i0 + span + 1, tw), tri, bbox,
-                                         blocks, el_first, el_end, face_element, priority, tie_m, near, seen, seen_z)
+            window = (max(j0 - 1, 0), min(j0 + span + 1, th), max(i0 - 1, 0), min(i0 + span + 1, tw))
+            winner, z = _resolve_exactly(x, y, buffers, window, faces, elements, seen, seen_z)
             if winner >= 0:
                 index[p], depth[p] = winner, z
     return exact.sum()
-
-
-@numba.njit(cache=True, inline="always")
-def _window_hit(tri, bbox, face_b, face_c, face_element, e, j0, i0, span, x, y, near):
-    """Nearest depth at which a face of element e seen near the ray (passes B and C, one texel around the
-    window) contains the ray; inf when none does."""
-    z, tested = np.inf, -1
-    th, tw = face_b.shape
-    for jj in range(max(j0 - 1, 0), min(j0 + span + 1, th)):
-        for ii in range(max(i0 - 1, 0), min(i0 + span + 1, tw)):
-            for f in (face_b[jj, ii], face_c[jj, ii]):
-                if f >= 0 and f != tested and face_element[f] == e:  # mostly one face: test it once
-                    z, tested = min(z, _hit(tri, bbox, f, x, y, near)), f
-    return z

@@ -1,14 +1,15 @@
 """The `opengl` backend: rasterise undistorted pinhole tiles with OpenGL, then resolve every pixel on its ray.
 
-Per scene (constructor): one vertex buffer in the process's shared standalone EGL context (moderngl; Mesa
-llvmpipe on a CPU, the vendor driver on a GPU). Per camera (cached): the pixel rays of its lens model, the
-pinhole tiles that cover them (gl_layout: texel for pixel for an undistorted camera, else `supersample`
-texels per spacing of the densest pixels, cube faces for wide fisheye lenses) and which pixel each tile
-resolves. Per photo and tile: pass A (nearest face), pass B (the tie rule), for a distorted camera pass C
-(the edges of faces thinner than a few texels), read back; then every pixel is resolved on its true ray
-from the texels around it, exactly where they are mixed (gl_remap). Lens distortion, triangles crossing
-the camera plane (GL clips them at NEAR_M, the exact test rejects hits nearer) and ties so follow the
-reference backend up to features that fall between texels.
+Per scene (constructor): the shader programs and one vertex buffer in the process's shared standalone EGL
+context (moderngl; Mesa llvmpipe on a CPU, the vendor driver on a GPU), owned by the renderer. Per camera
+(kept by the renderer): the pixel rays of its lens model, the pinhole tiles that cover them (gl_layout:
+texel for pixel for an undistorted camera, else `supersample` texels per spacing of the densest pixels,
+cube faces for wide fisheye lenses) and which pixel each tile resolves. Per photo and tile: pass A
+(nearest face), pass B (the tie rule), for a distorted camera pass C (the edges of faces thinner than a
+few texels), read back; then every pixel is resolved on its true ray from the texels around it, exactly
+where they are mixed (gl_remap). Lens distortion, triangles crossing the camera plane (GL clips them at
+NEAR_M, the exact test rejects hits nearer) and ties so follow the reference backend up to features that
+fall between texels.
 
 full_silhouette_px: for an undistorted camera every element is drawn into the canvas tiles and counts the
 texels it covers once (gl_programs); for a distorted camera, whose canvas pixels are not a texel grid,
@@ -36,9 +37,23 @@ from bimlabel_core.render.base import (
 )
 from bimlabel_core.render.camera_cache import CameraCache
 from bimlabel_core.render.gl_layout import VIEW_FROM_CAM, RenderLayout, Tile, canvas_tiles, render_layout
-from bimlabel_core.render.gl_programs import clip_from_view, current_context, programs, release_later, shared_context
-from bimlabel_core.render.gl_remap import block_boxes, faces_of_keys, resolve_tile
-from bimlabel_core.render.numba_zbuffer import NumbaRenderer, _setup_triangles
+from bimlabel_core.render.gl_programs import (
+    clip_from_view,
+    compile_programs,
+    current_context,
+    release_later,
+    shared_context,
+)
+from bimlabel_core.render.gl_remap import (
+    ElementTies,
+    RayFaces,
+    TileBuffers,
+    TileGrid,
+    block_boxes,
+    faces_of_keys,
+    resolve_tile,
+)
+from bimlabel_core.render.numba_zbuffer import CameraTables, NumbaRenderer, _setup_triangles
 
 GUARD_TEXELS = 2
 """Texels around a tile's core, so that the texels about any of its pixels lie inside it."""
@@ -46,7 +61,7 @@ THIN_TEXELS = 3.0
 """Faces whose smallest altitude is below this many texels also draw their edges in pass C."""
 VIEW_COST_TEXELS_PER_FACE = 8.0
 """Drawing the scene into one more view costs about as much as this many texels per face (vertex work
-and triangle set-up against fragments, measured with llvmpipe): a wide lens takes a cube only when that
+and triangle set-up against fragments, on llvmpipe): a wide lens takes a cube only when that
 saves more."""
 _MAX_RANKS = 1 << 22  # pass B encodes rank / n_ranks in a float depth
 KEY_TOP = (1 << 30) - 1  # near-tie image: KEY_TOP - key, so an atomic max keeps the best key above the clear value
@@ -74,19 +89,26 @@ class OpenGLRenderer:
 
     supersample: texels per spacing of the densest pixels of a distorted camera (1.5 meets the
     reference-agreement criteria of the render tests with a margin; 1 does not); max_tile_px: the largest
-    framebuffer side (also bounded by the driver's limits).
+    framebuffer side (also bounded by the driver's limits); camera_tables: the numba backend's per-camera
+    ray tables to share with other renderers (None: its own).
     """
 
-    def __init__(self, scene: Scene, supersample: float = 1.5, max_tile_px: int = 4096):
+    def __init__(self, scene: Scene, supersample: float = 1.5, max_tile_px: int = 4096,
+                 camera_tables: CameraTables | None = None):
         if not supersample > 0:
             raise ValueError(f"opengl renderer: supersample must be > 0, got {supersample}")
         self.scene, self.supersample, self._moderngl = scene, float(supersample), moderngl
+        self.camera_tables = CameraTables() if camera_tables is None else camera_tables
+        """The numba backend's ray tables, for the full silhouettes of distorted cameras; shared with
+        other renderers when given (render.base.camera_tables_for)."""
         self.vertices = np.ascontiguousarray(scene.vertices_m, np.float64)
         self.faces = np.ascontiguousarray(scene.faces, np.int64)
         self.face_element = np.ascontiguousarray(scene.face_element, np.int32)
         self.priority = np.ascontiguousarray(scene.priorities(), np.int32)
         self.ranges = scene.element_ranges()
-        self.el_first, self.el_end = _element_spans(self.ranges, len(self.priority))
+        first_face, end_face = _element_spans(self.ranges, len(self.priority))
+        self.element_ties = ElementTies(first_face, end_face, self.face_element, self.priority,
+                                        float(scene.tie_tolerance_m), NEAR_M)
         rank_of_face, key_of_element, self.key_face = _tie_tables(self.priority, self.face_element, self.ranges)
         self.n_ranks = int(rank_of_face.max()) + 1 if len(rank_of_face) else 1
         if self.n_ranks > _MAX_RANKS:
@@ -106,7 +128,8 @@ class OpenGLRenderer:
             data["position"] = self.vertices[self.faces.reshape(-1)] - self.centre_m
             data["rank"] = np.repeat(rank_of_face, 3)
             data["key"] = np.repeat(key_of_element[self.face_element], 3)
-            self.programs = programs(self.ctx)
+            self.programs = compile_programs(self.ctx)
+            self._gl.add(*self.programs.values())
             self._vbo = self._gl.add(self.ctx.buffer(data.tobytes() if len(data) else bytes(16)))
             self._vaos = {name: self._gl.add(self.ctx.vertex_array(program, [_attributes(program, self._vbo)]))
                           for name, program in self.programs.items()}
@@ -180,9 +203,9 @@ class OpenGLRenderer:
             self._targets = (size[0], size[1], objects, fbo_a, fbo_b, fbo_c, fbo_d, z, face_a, near_tie)
         return self._targets[3:]
 
-    def _draw_tile(self, tile: Tile, far_m: float, edges: bool) -> tuple[np.ndarray, ...]:
-        """Face buffers (height, width) int32 (negative: none): pass A, pass B, pass C and pass B's near
-        ties; without edges (texel centres on the pixel rays) B stands in for the last two."""
+    def _draw_tile(self, tile: Tile, far_m: float, edges: bool) -> TileBuffers:
+        """The tile's face buffers: pass A, pass B, pass C and pass B's near ties; without edges (texel
+        centres on the pixel rays) B stands in for the last two."""
         mgl, ctx = self._moderngl, self.ctx
         fbo_a, fbo_b, fbo_c, fbo_d, z_texture, face_a_texture, near_tie = self._render_targets(tile.width, tile.height)
         viewport = (0, 0, tile.width, tile.height)
@@ -222,13 +245,13 @@ class OpenGLRenderer:
         fbo_a.read_into(face_a, viewport=viewport, components=1, attachment=1, dtype="i4")
         fbo_b.read_into(face_b, viewport=viewport, components=1, attachment=0, dtype="i4")
         if not edges:  # texel centres are the pixel rays: pass B decided the tie on them already
-            return face_a, face_b, face_b, face_b
+            return TileBuffers(face_a, face_b, face_b, face_b)
         face_c, face_d = (np.empty((tile.height, tile.width), np.int32) for _ in range(2))
         fbo_c.read_into(face_c, viewport=viewport, components=1, attachment=0, dtype="i4")
         ctx.memory_barrier()  # pass B's near-tie image stores are complete before the image is read
         fbo_d.read_into(face_d, viewport=viewport, components=1, attachment=0, dtype="i4")
         faces_of_keys(face_d, self.key_face, KEY_TOP)
-        return face_a, face_b, face_c, face_d
+        return TileBuffers(face_a, face_b, face_c, face_d)
 
     def render(self, camera: Camera, cam_from_world: npt.ArrayLike, scratch=None,
                with_depth: bool = True) -> Rendering:
@@ -241,13 +264,11 @@ class OpenGLRenderer:
             v_cam, far_m = self._set_pose(cam_from_world)
             if len(self.faces):
                 tri, bbox = _setup_triangles(v_cam, self.faces, NEAR_M)  # the numba backend's ray-face test
-                blocks = block_boxes(bbox)
+                faces = RayFaces(tri, bbox, block_boxes(bbox))
                 for tile, pixels in zip(layout.tiles, layout.pixels, strict=True):
-                    faces = self._draw_tile(tile, far_m, edges=not camera.is_pinhole)
-                    resolve_tile(pixels, rays, VIEW_FROM_CAM[tile.view], tile.fx, tile.fy, tile.cx, tile.cy,
-                                 camera.is_pinhole, *faces, tri, bbox, blocks, self.el_first,
-                                 self.el_end, self.face_element, self.priority, float(self.scene.tie_tolerance_m),
-                                 NEAR_M, index, depth)
+                    buffers = self._draw_tile(tile, far_m, edges=not camera.is_pinhole)
+                    grid = TileGrid(VIEW_FROM_CAM[tile.view], tile.fx, tile.fy, tile.cx, tile.cy, camera.is_pinhole)
+                    resolve_tile(pixels, rays, grid, buffers, faces, self.element_ties, index, depth)
         index = index.reshape(camera.height, camera.width)
         return Rendering(index, depth.reshape(camera.height, camera.width), visible_counts(index))
 
@@ -256,7 +277,7 @@ class OpenGLRenderer:
         check_renderable(camera)
         if not camera.is_pinhole:
             if self._numba is None:
-                self._numba = NumbaRenderer(self.scene)
+                self._numba = NumbaRenderer(self.scene, self.camera_tables)
             return self._numba.full_silhouette_px(camera, cam_from_world, elements, margin)
         mx, my = canvas_margin_px(camera, margin)
         wanted = [e for e in sorted(set(int(e) for e in elements)) if e in self.ranges]

@@ -17,7 +17,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TypeVar
 
-from bimlabel_core.config.site import COMPUTED, Site, is_url
+from bimlabel_core.config.site import COMPUTED, RegistrationSpec, Site, is_url
 
 T = TypeVar("T")
 
@@ -41,7 +41,7 @@ def check_site_inputs(site: Site, dates: Sequence[str] | None, site_out: str | P
     parsed before. A remote input whose copy in the cache is current (by the storage's fingerprint) is
     parsed from that copy; a new or changed one is downloaded to a scratch folder outside OUT, parsed
     there and dropped (the run fetches it again into its cache)."""
-    from bimlabel_core.storage.fetch import check_storage_options
+    from bimlabel_core.storage.options import check_storage_options
 
     check_storage_options(site)
     cache = Path(site_out) / "cache"
@@ -73,7 +73,7 @@ def _check_all(site: Site, dates: Sequence[str] | None, cache: Path, inputs: _In
             check_as_built(inputs.readable(observation.as_built, f"{date}-as_built.csv", f"{key}.as_built"))
         reconstruction = inputs.readable(observation.reconstruction, f"{date}-reconstruction",
                                          f"{key}.reconstruction")
-        _check_reconstruction(site, observation, reconstruction, ifc_paths[0], cache / "observations" / date)
+        _check_reconstruction(observation.registration, reconstruction, ifc_paths[0], cache / "observations" / date)
 
 
 class _Inputs:
@@ -86,7 +86,8 @@ class _Inputs:
         """Local path parsed -> the URL it is a copy of."""
 
     def readable(self, location: str, name: str, key: str) -> str:
-        from bimlabel_core.storage.fetch import fetch_location, input_copy_path, is_current_copy, storage_options_for
+        from bimlabel_core.storage.inputs import fetch_location, input_copy_path, is_current_copy
+        from bimlabel_core.storage.options import storage_options_for
 
         if not is_url(location):
             if not Path(location).exists():
@@ -116,7 +117,8 @@ def _check_images(site: Site, images: str, key: str) -> None:
             raise ValueError(f"{site.path}: {key}: {images} does not exist" if not Path(images).exists()
                              else f"{site.path}: {key}: {images} is not a folder")
         return
-    from bimlabel_core.storage.fetch import list_images, storage_options_for
+    from bimlabel_core.storage.options import storage_options_for
+    from bimlabel_core.storage.photos import list_images
 
     if not list_images(images, storage_options_for(images, site)):
         raise ValueError(f"{site.path}: {images}: no photos there")
@@ -167,18 +169,16 @@ def check_as_built(path: str | Path) -> None:
     parsed(path, "as-built table", lambda: read_as_built_csv(path))
 
 
-def _check_reconstruction(site: Site, observation, reconstruction: str, ifc_path: str, folder: Path) -> None:
+def _check_reconstruction(spec: RegistrationSpec, reconstruction: str, ifc_path: str, folder: Path) -> None:
     """The observation's reconstruction loads and registers, unless its camera table in the cache was
     made from the same files (bimlabel_core.cameras.pose_registration's digest)."""
     from bimlabel_core.cameras.pose_registration import observation_inputs_digest, register_reconstruction
 
-    spec = observation.registration.to_spec()
-    digest = parsed(reconstruction, "reconstruction",
-                    lambda: observation_inputs_digest(reconstruction, spec, site.base_dir, ifc_path))
+    digest = parsed(reconstruction, "reconstruction", lambda: observation_inputs_digest(reconstruction, spec, ifc_path))
     try:
         if (folder / "cameras.digest").read_text().strip() == digest and (folder / "cameras.parquet").is_file():
             return
     except OSError:
         pass
     parsed(reconstruction, "reconstruction",
-           lambda: register_reconstruction(reconstruction, spec, site.base_dir, ifc_path))
+           lambda: register_reconstruction(reconstruction, spec, ifc_path))

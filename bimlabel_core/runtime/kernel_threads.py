@@ -3,7 +3,8 @@
 One photo in flight runs its kernels on every core. With two photos in flight, each runs them on its
 own core, without the GIL: on few cores that keeps the cores busier than splitting each photo into
 bands, which balance badly (a view's work is uneven over its rows). Both variants compute the same
-thing in the same order per band, so the outputs are the same byte for byte.
+thing in the same order per band, so the outputs are the same byte for byte. PhotoComputeSlots decides,
+photo by photo, which variant runs.
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
-_STATE = threading.local()
+_THREAD = threading.local()
+"""Per thread: `one_core`, whether its two-way kernels run their one-core variant (one_core_per_kernel)."""
 
 
 class TwoWayKernel:
@@ -33,8 +35,9 @@ class TwoWayKernel:
     def one_core(self):
         """The same code compiled parallel but without the GIL, run inside one_core_per_kernel on one
         thread (numba's thread count is per calling thread). Compiled on first use, then cached on disk
-        like the parallel one. (A plain serial compile of the same code ran the silhouette kernel at
-        half the speed: parfors outline the loop body into a function LLVM optimises better.)"""
+        like the parallel one. It is a parallel compile rather than a serial one because parfors outline
+        the loop body into a function of its own, which LLVM optimises better (the silhouette kernel runs
+        twice as fast)."""
         if self._one_core is None:
             with self._lock:
                 if self._one_core is None:
@@ -42,7 +45,7 @@ class TwoWayKernel:
         return self._one_core
 
     def __call__(self, *args):
-        kernel = self.one_core if getattr(_STATE, "one_core", False) else self.parallel
+        kernel = self.one_core if getattr(_THREAD, "one_core", False) else self.parallel
         return kernel(*args)
 
 
@@ -67,14 +70,19 @@ def one_core_per_kernel() -> Iterator[None]:
     """Within the block, this thread's two-way kernels run on one thread, without the GIL."""
     import numba
 
-    previous, threads = getattr(_STATE, "one_core", False), numba.get_num_threads()
-    _STATE.one_core = True
+    previous, threads = getattr(_THREAD, "one_core", False), numba.get_num_threads()
+    _THREAD.one_core = True
     numba.set_num_threads(1)  # this thread's launches only
     try:
         yield
     finally:
         numba.set_num_threads(threads)
-        _STATE.one_core = previous
+        _THREAD.one_core = previous
+
+
+SHARED_UP_TO_CORES = 2
+"""Up to this many cores, photos in flight share the cores one each; on more, one photo at a time gets
+them all (a photo's bands then balance well enough, and one core per photo would idle the rest)."""
 
 
 def photos_share_cores() -> bool:
@@ -89,34 +97,36 @@ def photos_share_cores() -> bool:
     return numba.threading_layer() in ("omp", "tbb")
 
 
-SHARED_UP_TO_CORES = 2
-"""Up to this many cores, photos in flight share the cores one each; on more, one photo at a time gets
-them all (a photo's bands then balance well enough, and one core per photo would idle the rest)."""
+class PhotoComputeSlots:
+    """Who gets the cores among the photos of one labelling process (a labels.labelling_state.LabellingState
+    holds one)."""
 
-_COMPUTING = [0]
-_COMPUTING_LOCK = threading.Lock()
-_ALL_CORES = threading.Lock()
+    def __init__(self) -> None:
+        self._computing = 0
+        """Photos inside slot() where photos share the cores."""
+        self._computing_lock = threading.Lock()
+        self._all_cores = threading.Lock()
+        """Held by the one photo computing where photos do not share the cores."""
 
-
-@contextmanager
-def photo_compute_slot() -> Iterator[bool]:
-    """Around one photo's kernels. Where photos_share_cores(): all cores when no other photo of this
-    process is computing, else one core (both run at once). Elsewhere: one photo at a time, all cores.
-    Yields whether this photo got all cores. (Parallel variants hold the GIL while they run, so two of
-    them never run at once.)"""
-    if not photos_share_cores():
-        with _ALL_CORES:
-            yield True
-        return
-    with _COMPUTING_LOCK:
-        alone = _COMPUTING[0] == 0
-        _COMPUTING[0] += 1
-    try:
-        if alone:
-            yield True
-        else:
-            with one_core_per_kernel():
-                yield False
-    finally:
-        with _COMPUTING_LOCK:
-            _COMPUTING[0] -= 1
+    @contextmanager
+    def slot(self) -> Iterator[bool]:
+        """Around one photo's kernels. Where photos_share_cores(): all cores when no other photo is
+        computing, else one core (both run at once). Elsewhere: one photo at a time, all cores. Yields
+        whether this photo got all cores. (Parallel variants hold the GIL while they run, so two of them
+        never run at once.)"""
+        if not photos_share_cores():
+            with self._all_cores:
+                yield True
+            return
+        with self._computing_lock:
+            alone = self._computing == 0
+            self._computing += 1
+        try:
+            if alone:
+                yield True
+            else:
+                with one_core_per_kernel():
+                    yield False
+        finally:
+            with self._computing_lock:
+                self._computing -= 1

@@ -2,15 +2,14 @@
 
 glibc gives each thread that allocates an arena of its own (up to 8 per core). The photo threads
 allocate and free large buffers (PNG encodings, kernel work arrays), and memory freed in one arena is
-not reused by another. Labelling 16 photos of 20 MP six times over on 4 threads, in-process, the
-resident memory grew by about 1.2 MB per photo with glibc's default; with two arenas it stayed flat
-and ran faster. MALLOC_ARENA_MAX does the same for processes started with it (Dask workers).
+not reused by another, so with one arena per thread the resident memory grows with every photo. With
+two arenas it stays flat, and allocation is no slower. MALLOC_ARENA_MAX does the same for processes
+started with it (Dask workers).
 
 Within an arena, a buffer freed below one still in use stays resident: free() only gives back the
-heap's top. When photos in flight happen to peak together, the heap grows and stays grown. The
-command line labelling 260 photos of 20 MP (4 batch threads, SMB fetches): resident memory after the
-first photos 1,300 MB with free() alone, 1,170 to 1,220 MB with release_free_heap after each photo,
-at the same wall time.
+heap's top. When photos in flight happen to peak together, the heap grows and stays grown.
+release_free_heap, called after each photo, gives back the free pages wherever they lie, so the
+resident memory follows what the photos in flight hold.
 """
 
 from __future__ import annotations

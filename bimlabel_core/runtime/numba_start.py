@@ -1,9 +1,9 @@
 """Numba's one-off start in a process, done ahead of the first kernel when there is time to spare.
 
 The first kernel a process compiles or loads from numba's cache makes numba load its typing and
-lowering registries: about 0.6 s here, 0.28 s of it importing scipy.linalg to find a BLAS. A run
-that waits for its Prefect server to start does this while it waits (flows.runtime), so its first
-photo does not.
+lowering registries (among them scipy.linalg, imported to find a BLAS), which takes most of a second.
+A run that waits for its Prefect server to start does this while it waits (flows.runtime), so that its
+first photo does not.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """Full-size arrays kept from one photo to the next, so each photo does not fault in fresh memory.
 
 A 20 MP photo needs a few full-frame buffers (the element index, the PNGs' pixel values), 80 MB each
-at most. Allocating them anew per photo had the kernel fault in and zero every page each time:
-0.03-1 s per buffer here, as much as a render. A ScratchBuffers holds one array per name and hands it
+at most. A buffer allocated anew per photo makes the kernel fault in and zero every page of it each
+time, which can take as long as the render. A ScratchBuffers holds one array per name and hands it
 back while the shape and dtype stay the same.
 """
 

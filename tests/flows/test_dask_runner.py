@@ -58,7 +58,7 @@ def test_an_existing_cluster_at_an_address_gives_the_same_dataset(thread_run, tr
                       "--dask-address", address)
     assert result.returncode == 0, result.stderr[-3000:]
     assert tree_digest(out / "demo_truth" / "dataset") == tree_digest(thread_run / "demo_truth" / "dataset")
-    renderers = client.run(lambda: len(__import__("bimlabel_core.labels.label_batch", fromlist=["_"])._RENDERERS))
+    renderers = client.run(lambda: __import__("tasks.render", fromlist=["_"]).labelling_state().renderers_held)
     assert len(renderers) == 2 and all(n >= 1 for n in renderers.values())  # both workers rendered batches
     assert all(n <= 4 for n in renderers.values())  # one scene per observation and tie order, not per batch
 

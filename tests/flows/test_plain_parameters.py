@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 from prefect import Flow
 
-from flows.plain_parameters import PlainParameterFlow, is_plain
+from flows.plain_parameters import PlainParameterFlow
+from flows.prefect_patches import is_plain
 
 # Prefect's own encoder imports FastAPI, whose telemetry module imports a deprecated opentelemetry path
 pytestmark = pytest.mark.filterwarnings("ignore:The opentelemetry._logs module is deprecated:DeprecationWarning")
@@ -49,7 +50,7 @@ def test_a_copy_with_other_options_keeps_the_plain_encoding():
 def test_a_copy_with_another_task_runner_equals_prefects_own_copy():
     from prefect.task_runners import ThreadPoolTaskRunner
 
-    from flows.plain_parameters import HOOK_LISTS
+    from flows.prefect_patches import HOOK_LISTS
 
     original = PlainParameterFlow(_f, name="plain", on_completion=[lambda *a: None])
     runner = ThreadPoolTaskRunner(max_workers=3)

@@ -66,7 +66,7 @@ def test_an_as_built_table_changed_on_smb_between_runs_gives_the_dataset_of_a_cl
 def test_prefect_retries_a_listing_only_when_the_server_was_unreachable():
     from prefect.states import Completed, Failed
 
-    from bimlabel_core.storage.fetch import StorageError
+    from bimlabel_core.storage.errors import StorageError
     from tasks.fetch import _transient_failure
 
     def retried(exc: Exception) -> bool:
@@ -82,7 +82,7 @@ def test_prefect_retries_a_listing_only_when_the_server_was_unreachable():
 
 
 def test_two_inputs_of_one_name_get_their_own_copies(tmp_path):
-    from bimlabel_core.storage.fetch import input_copy_path
+    from bimlabel_core.storage.inputs import input_copy_path
 
     first = input_copy_path("smb://nas/a/model.ifc", tmp_path, "model.ifc")
     second = input_copy_path("smb://nas/b/model.ifc", tmp_path, "model.ifc")

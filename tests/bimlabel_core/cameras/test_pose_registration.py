@@ -2,14 +2,14 @@
 
 import json
 import shutil
-from pathlib import Path
-from types import MappingProxyType
 
 import numpy as np
 import pytest
 
 from bimlabel_core.cameras import pose_registration
-from bimlabel_core.cameras.poses import read_camera_table
+from bimlabel_core.cameras.poses import read_camera_table, reconstruction_files
+from bimlabel_core.config.site import RegistrationSpec
+from bimlabel_core.files.digests import file_digest
 
 
 @pytest.fixture()
@@ -34,14 +34,16 @@ def reads(monkeypatch):
     return seen
 
 
-SCALED = {"world_from_sfm": [[2, 0, 0, 1], [0, 2, 0, 2], [0, 0, 2, 3], [0, 0, 0, 1]]}
+SCALED = RegistrationSpec("matrix", world_from_sfm=((2.0, 0.0, 0.0, 1.0), (0.0, 2.0, 0.0, 2.0), (0.0, 0.0, 2.0, 3.0),
+                                                     (0.0, 0.0, 0.0, 1.0)))
+IDENTITY = RegistrationSpec("identity")
 
 
 def test_a_rerun_with_the_same_inputs_reads_the_summary_back_not_the_reconstruction(lund_copy, tmp_path, reads):
     folder = tmp_path / "obs"
-    first = pose_registration.observation_cameras(lund_copy, SCALED, tmp_path, None, folder)
+    first = pose_registration.observation_cameras(lund_copy, SCALED, None, folder)
     table = (folder / "cameras.parquet").read_bytes()
-    again = pose_registration.observation_cameras(lund_copy, SCALED, tmp_path, None, folder)
+    again = pose_registration.observation_cameras(lund_copy, SCALED, None, folder)
     assert reads == [str(lund_copy)]
     assert again == first
     assert len(first["images"]) == 29 and first["method"] == "matrix"
@@ -52,10 +54,10 @@ def test_a_rerun_with_the_same_inputs_reads_the_summary_back_not_the_reconstruct
 
 def test_a_model_file_rewritten_with_the_same_bytes_is_not_a_change(lund_copy, tmp_path, reads):
     folder = tmp_path / "obs"
-    pose_registration.observation_cameras(lund_copy, "identity", tmp_path, None, folder)
+    pose_registration.observation_cameras(lund_copy, IDENTITY, None, folder)
     cameras = lund_copy / "cameras.bin"
     cameras.write_bytes(cameras.read_bytes())  # a new mtime, the same content
-    pose_registration.observation_cameras(lund_copy, "identity", tmp_path, None, folder)
+    pose_registration.observation_cameras(lund_copy, IDENTITY, None, folder)
     assert len(reads) == 1
 
 
@@ -63,8 +65,8 @@ def test_a_model_file_rewritten_with_the_same_bytes_is_not_a_change(lund_copy, t
 def test_any_changed_input_or_missing_output_reads_the_reconstruction_again(shared_data, lund_copy, tmp_path, reads,
                                                                              change):
     folder = tmp_path / "obs"
-    first = pose_registration.observation_cameras(lund_copy, "identity", tmp_path, None, folder)
-    spec = "identity"
+    first = pose_registration.observation_cameras(lund_copy, IDENTITY, None, folder)
+    spec = IDENTITY
     if change == "spec":
         spec = SCALED
     elif change == "model files":  # the same model as text files
@@ -75,7 +77,7 @@ def test_any_changed_input_or_missing_output_reads_the_reconstruction_again(shar
         (folder / "cameras.digest").unlink()
     else:
         (folder / "cameras.parquet").unlink()
-    again = pose_registration.observation_cameras(lund_copy, spec, tmp_path, None, folder)
+    again = pose_registration.observation_cameras(lund_copy, spec, None, folder)
     assert len(reads) == 2
     assert again["images"] == first["images"]
     poses = read_camera_table(folder / "cameras.parquet")
@@ -86,11 +88,11 @@ def test_any_changed_input_or_missing_output_reads_the_reconstruction_again(shar
 
 def test_a_failed_read_leaves_no_digest_so_the_next_run_reads_again(lund_copy, tmp_path, reads):
     folder = tmp_path / "obs"
-    pose_registration.observation_cameras(lund_copy, "identity", tmp_path, None, folder)
+    pose_registration.observation_cameras(lund_copy, IDENTITY, None, folder)
     points = lund_copy / "points3D.bin"
     points.write_bytes(points.read_bytes()[:9])  # truncated
     with pytest.raises(ValueError, match="sparse"):
-        pose_registration.observation_cameras(lund_copy, "identity", tmp_path, None, folder)
+        pose_registration.observation_cameras(lund_copy, IDENTITY, None, folder)
     assert not (folder / "cameras.digest").exists()
 
 
@@ -100,17 +102,47 @@ def _gcp_rows(shift_x_m):
         f"p{k},{a},{b},{c},{a + shift_x_m},{b},{c}\n" for k, (a, b, c) in enumerate(points))
 
 
-@pytest.mark.parametrize("spec", [{"gcp": "gcp.csv"}, MappingProxyType({"gcp": Path("gcp.csv")})],
-                         ids=["dict of str", "mapping of path"])  # every form registration_from_spec reads
-def test_a_changed_control_point_file_is_a_changed_input(lund_copy, tmp_path, reads, spec):
+def test_a_changed_control_point_file_is_a_changed_input(lund_copy, tmp_path, reads):
     gcp = tmp_path / "gcp.csv"
     gcp.write_text(_gcp_rows(1.0))
+    spec = RegistrationSpec("gcp", gcp=str(gcp))
     folder = tmp_path / "obs"
-    pose_registration.observation_cameras(lund_copy, spec, tmp_path, None, folder)
-    pose_registration.observation_cameras(lund_copy, spec, tmp_path, None, folder)
+    pose_registration.observation_cameras(lund_copy, spec, None, folder)
+    pose_registration.observation_cameras(lund_copy, spec, None, folder)
     assert len(reads) == 1
     gcp.write_text(_gcp_rows(2.0))
-    pose_registration.observation_cameras(lund_copy, spec, tmp_path, None, folder)
+    pose_registration.observation_cameras(lund_copy, spec, None, folder)
     assert len(reads) == 2
     world_from_sfm = json.loads((folder / "registration.json").read_text())["world_from_sfm"]
     assert world_from_sfm[0][3] == pytest.approx(2.0)
+
+
+def test_the_registration_report_comes_back_as_registration_json_holds_it(lund_copy, tmp_path):
+    folder = tmp_path / "obs"
+    first = pose_registration.observation_cameras(lund_copy, SCALED, None, folder)
+    again = pose_registration.observation_cameras(lund_copy, SCALED, None, folder)
+    assert first["registration"] == again["registration"] == json.loads((folder / "registration.json").read_text())
+    assert first["registration"]["scale"] == pytest.approx(2.0) and first["registration"]["method"] == "matrix"
+
+
+@pytest.mark.parametrize(("spec", "as_written"), [
+    (IDENTITY, "identity"),
+    (SCALED, {"world_from_sfm": [[2.0, 0.0, 0.0, 1.0], [0.0, 2.0, 0.0, 2.0], [0.0, 0.0, 2.0, 3.0],
+                                 [0.0, 0.0, 0.0, 1.0]]}),
+    (RegistrationSpec("ifc_map_conversion"), {"ifc_map_conversion": True}),
+], ids=["identity", "matrix", "ifc_map_conversion"])
+def test_the_camera_digest_hashes_the_registration_as_the_site_file_writes_it(lund_copy, spec, as_written):
+    """Caches of earlier runs (which hashed the site file's form of the registration) stay valid."""
+    extra = json.dumps({"spec": as_written, "missing": [], "version": pose_registration.POSES_VERSION},
+                       sort_keys=True, default=str)
+    expected = file_digest(reconstruction_files(lund_copy), extra)
+    assert pose_registration.observation_inputs_digest(lund_copy, spec) == expected
+
+
+def test_the_camera_digest_of_control_points_hashes_their_file_and_its_path(lund_copy, tmp_path):
+    gcp = tmp_path / "gcp.csv"
+    gcp.write_text(_gcp_rows(1.0))
+    extra = json.dumps({"spec": {"gcp": str(gcp)}, "missing": [], "version": pose_registration.POSES_VERSION},
+                       sort_keys=True, default=str)
+    expected = file_digest([*reconstruction_files(lund_copy), gcp], extra)
+    assert pose_registration.observation_inputs_digest(lund_copy, RegistrationSpec("gcp", gcp=str(gcp))) == expected

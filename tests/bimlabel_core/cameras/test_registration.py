@@ -1,4 +1,4 @@
-"""Tests of bimlabel_core.registration: Umeyama, RANSAC, GCP files, specs, IfcMapConversion, ICP."""
+"""Tests of bimlabel_core.cameras.registration: Umeyama, RANSAC, GCP files, specs, IfcMapConversion, ICP."""
 
 import math
 
@@ -13,6 +13,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from bimlabel_core.cameras import registration as reg
+from bimlabel_core.config.site import RegistrationSpec
 from bimlabel_core.geometry import similarity
 
 
@@ -131,43 +132,45 @@ def test_duplicate_and_missing_gcp_files_raise(tmp_path):
 
 
 def test_identity_spec_gives_the_identity():
-    result = reg.registration_from_spec("identity")
+    result = reg.registration_from_spec(RegistrationSpec("identity"))
     np.testing.assert_array_equal(result.world_from_sfm, np.eye(4))
     assert result.scale == 1.0 and result.method == "identity" and math.isnan(result.rms_m)
 
 
+def _matrix_spec(matrix: np.ndarray) -> RegistrationSpec:
+    return RegistrationSpec("matrix", world_from_sfm=tuple(tuple(row) for row in matrix.tolist()))
+
+
 def test_matrix_spec_accepts_a_similarity_and_refuses_a_shear():
     _, _, _, world_from_sfm = _known_similarity()
-    result = reg.registration_from_spec({"world_from_sfm": world_from_sfm.round(9).tolist()})
+    result = reg.registration_from_spec(_matrix_spec(world_from_sfm.round(9)))
     np.testing.assert_allclose(result.world_from_sfm, world_from_sfm, atol=1e-8)
     assert result.scale == pytest.approx(2.5)
     sheared = np.eye(4)
     sheared[0, 1] = 0.1
-    with pytest.raises(ValueError, match="not a similarity"):
-        reg.registration_from_spec({"world_from_sfm": sheared.tolist()})
+    with pytest.raises(ValueError, match="registration world_from_sfm: not a similarity"):
+        reg.registration_from_spec(_matrix_spec(sheared))
     bad_row = np.eye(4)
     bad_row[3, 0] = 1.0
     with pytest.raises(ValueError, match="last row"):
-        reg.registration_from_spec({"world_from_sfm": bad_row.tolist()})
+        reg.registration_from_spec(_matrix_spec(bad_row))
 
 
-def test_gcp_spec_reads_the_file_relative_to_the_base_dir(tmp_path):
+def test_gcp_spec_fits_the_points_of_its_file(tmp_path):
     _, _, _, world_from_sfm = _known_similarity()
     points_sfm = np.random.default_rng(5).uniform(-5, 5, (5, 3))
     points_world = similarity.transform_points(world_from_sfm, points_sfm)
     table = np.hstack([points_sfm, points_world])
     rows = [f"g{i}," + ",".join(f"{v:.12f}" for v in row) for i, row in enumerate(table)]
     _write_gcp(tmp_path / "gcp.csv", rows)
-    result = reg.registration_from_spec({"gcp": "gcp.csv"}, base_dir=tmp_path)
+    result = reg.registration_from_spec(RegistrationSpec("gcp", gcp=str(tmp_path / "gcp.csv")))
     np.testing.assert_allclose(result.world_from_sfm, world_from_sfm, atol=1e-8)
     assert result.names == ("g0", "g1", "g2", "g3", "g4") and result.inliers.all()
 
 
-@pytest.mark.parametrize("spec", ["sfm", {"gcp": "a.csv", "extra": 1}, {"ifc_map_conversion": False}, 3])
-def test_unknown_specs_raise_naming_the_spec(spec):
-    with pytest.raises(ValueError, match="not understood") as info:
-        reg.registration_from_spec(spec)
-    assert repr(spec) in str(info.value)
+def test_a_missing_control_point_file_is_named():
+    with pytest.raises(ValueError, match="nope.csv: control point file does not exist"):
+        reg.registration_from_spec(RegistrationSpec("gcp", gcp="/nowhere/nope.csv"))
 
 
 def _georeferenced_model(length_prefix=None, scale=None, map_prefix=None, with_map_unit=True):
@@ -235,9 +238,18 @@ def test_world_from_map_brings_map_coordinates_back_into_the_ifc_frame(tmp_path)
     model = ifcopenshell.open(str(path))
     back = similarity.transform_points(reg.world_from_map(model), EXPECTED_MAP_M)
     np.testing.assert_allclose(back, [[1.0, 2.0, 3.0]], atol=1e-9)
-    result = reg.registration_from_spec({"ifc_map_conversion": True}, ifc_file=model)
+    result = reg.registration_from_spec(RegistrationSpec("ifc_map_conversion"), ifc_file=model)
     assert result.method == "ifc_map_conversion"
     np.testing.assert_allclose(result.world_from_sfm, reg.world_from_map(model))
+
+
+def test_a_map_conversion_with_unequal_factors_is_refused_in_the_site_files_words(monkeypatch):
+    stretched = np.diag([1.0, 2.0, 1.0, 1.0])  # what an IfcMapConversionScaled with FactorY = 2 gives
+    monkeypatch.setattr(reg, "world_from_map", lambda ifc_file: stretched)
+    with pytest.raises(ValueError) as info:
+        reg.registration_from_spec(RegistrationSpec("ifc_map_conversion"), ifc_file=object())
+    assert str(info.value).startswith("registration {'ifc_map_conversion': True} (IfcMapConversionScaled factors): "
+                                      "not a similarity")
 
 
 def test_an_inconsistent_map_scale_is_refused():
@@ -251,7 +263,7 @@ def test_a_model_without_map_conversion_is_refused():
     with pytest.raises(ValueError, match="no IfcMapConversion"):
         reg.map_from_ifc(model)
     with pytest.raises(ValueError, match="needs the IFC model"):
-        reg.registration_from_spec({"ifc_map_conversion": True})
+        reg.registration_from_spec(RegistrationSpec("ifc_map_conversion"))
 
 
 def _room_mesh() -> tuple[np.ndarray, np.ndarray]:

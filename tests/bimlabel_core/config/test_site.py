@@ -114,14 +114,23 @@ def test_a_full_site_file_parses_with_paths_relative_to_it(tmp_path):
     assert third.reconstruction == str(tmp_path / "elsewhere/sfm")
     assert third.registration.method == "matrix"
     assert third.registration.world_from_sfm[0] == (2.0, 0.0, 0.0, 1.0)
-    assert fourth.registration.to_spec() == {"ifc_map_conversion": True}
+    assert fourth.registration == RegistrationSpec("ifc_map_conversion")
 
 
 def test_registration_specs_feed_registration_from_spec(tmp_path):
     site = read_site(_write(tmp_path, FULL_SITE))
-    matrix = registration_from_spec(site.observations[2].registration.to_spec(), site.base_dir)
+    matrix = registration_from_spec(site.observations[2].registration)
     assert matrix.method == "matrix" and matrix.scale == pytest.approx(2.0)
-    assert registration_from_spec(site.observations[0].registration.to_spec()).method == "identity"
+    assert registration_from_spec(site.observations[0].registration).method == "identity"
+
+
+@pytest.mark.parametrize(("method", "parts"), [
+    ("sfm", {}), ("gcp", {}), ("identity", {"gcp": "/a.csv"}), ("matrix", {}),
+    ("ifc_map_conversion", {"world_from_sfm": ((1.0,),)}),
+])
+def test_a_registration_record_holds_exactly_the_parts_of_its_method(method, parts):
+    with pytest.raises(ValueError, match=f"registration (method )?{method!r}"):
+        RegistrationSpec(method, **parts)
 
 
 def test_optional_sections_fall_back_to_documented_defaults(tmp_path):
@@ -178,7 +187,14 @@ BAD_SITES = {
     "password in a URL": (_site(head='name = "mini"\nifc = "smb://me:hunter2@nas/models/a.ifc"\n'),
                           r"ifc\[0\]: the URL contains a password"),
     "bad registration": (_site(registration='"magic"'),
-                         r"observations\[0\]\.registration: 'magic' is not understood"),
+                         r"observations\[0\]\.registration: 'magic' is not understood; expected 'identity', "
+                         r"\{gcp = \"gcp\.csv\"\}, \{world_from_sfm = \[\[4x4\]\]\} or \{ifc_map_conversion = true\}"),
+    "registration with an extra key": (_site(registration='{gcp = "a.csv", extra = 1}'),
+                                       r"observations\[0\]\.registration: \{'gcp': 'a\.csv', 'extra': 1\} is not "
+                                       r"understood"),
+    "map conversion turned off": (_site(registration="{ifc_map_conversion = false}"),
+                                  r"observations\[0\]\.registration: \{'ifc_map_conversion': False\} is not "
+                                  r"understood"),
     "3x4 matrix": (_site(registration=MATRIX_3X4),
                    r"observations\[0\]\.registration\.world_from_sfm: expected a 4x4 matrix .*got 3 rows"),
     "sheared matrix": (_site(registration=SHEARED),

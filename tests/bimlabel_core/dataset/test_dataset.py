@@ -61,7 +61,7 @@ def _write_dataset(root: Path, seed: int = 0, segmentation_format="rle") -> dict
     split_of = splits.assign_splits(keys, dates, seed=seed)
     categories = coco.category_records(DEFAULT_CATEGORIES)
     category_of_element = np.array([CATEGORY_ID[c] for c, _ in ELEMENTS])
-    label_filter = coco.LabelFilter()
+    label_filter = coco.LabelFilter(min_visible_px=64)
     out = root / "dataset"
     records: dict[str, tuple[list, list]] = {s: ([], []) for s in splits.SPLITS}
     ann_id = 0
@@ -241,12 +241,14 @@ def test_tiny_datasets_still_get_a_train_image_and_then_one_per_split(n, expecte
     assert splits.split_counts(n, (1.0, 0.0, 0.0)) == (n, 0, 0)
 
 
-def test_the_overlay_sample_is_seeded_sorted_and_order_independent():
-    keys = [f"k{i:02d}" for i in range(40)]
-    sample = splits.overlay_sample(keys, 5, seed=1)
-    assert len(sample) == 5 and sample == sorted(sample) and set(sample) <= set(keys)
-    assert splits.overlay_sample(keys[::-1], 5, seed=1) == sample
-    assert splits.overlay_sample(keys[:3], 5) == keys[:3]
+def test_the_overlay_sample_spreads_evenly_over_the_photos_in_their_order():
+    names = [f"p{i:02d}.jpg" for i in range(20)]
+    assert splits.overlay_sample(names) == {f"p{i:02d}.jpg" for i in range(0, 16, 2)}  # 8, every 20 // 8 = 2nd
+    assert splits.overlay_sample(names[::-1], 3) == {"p19.jpg", "p13.jpg", "p07.jpg"}  # every 6th from the first
+    assert splits.overlay_sample(names[:5]) == set(names[:5])  # fewer than 8: all
+    assert splits.overlay_sample([]) == set()
+    with pytest.raises(ValueError, match="n must be >= 1"):
+        splits.overlay_sample(names, 0)
 
 
 def test_bad_split_arguments_are_rejected():

@@ -1,4 +1,4 @@
-"""Tests of bimlabel_core.as_built: the as_built.csv reader and scan-vs-BIM detection."""
+"""Tests of bimlabel_core.fourd.as_built and fourd.detection: the as_built.csv reader and scan-vs-BIM detection."""
 
 import numpy as np
 import pytest

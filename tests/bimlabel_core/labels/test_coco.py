@@ -119,7 +119,7 @@ def test_the_default_filter_drops_specks_and_keeps_occluded_elements():
     index[10:30, 10:30] = 1  # 400 px
     found = extract_labels(index)
     default = coco.LabelFilter()
-    assert (default.min_visible_px, default.min_visib_fract, default.drop_zero_size_boxes) == (64, 0.0, True)
+    assert (default.min_visible_px, default.min_visib_fract, default.drop_zero_size_boxes) == (100, 0.0, True)
     assert not default.keeps(found[0], px_count_all=49)
     assert default.keeps(found[1], px_count_all=40_000)  # 1 % visible
     assert not coco.LabelFilter(min_visib_fract=0.1).keeps(found[1], px_count_all=40_000)

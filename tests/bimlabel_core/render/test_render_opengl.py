@@ -12,7 +12,7 @@ import pytest
 
 from bimlabel_core.bim.ifc_model import read_models
 from bimlabel_core.cameras.camera_models import Camera, pixel_grid_rays
-from bimlabel_core.render.base import Scene, get_renderer
+from bimlabel_core.render.base import Scene, camera_tables_for, get_renderer
 from bimlabel_core.render.gl_layout import render_layout
 from bimlabel_core.synth.ifc_builder import ModelBuilder
 from bimlabel_core.synth.trajectory import look_at
@@ -173,6 +173,27 @@ def test_each_camera_is_laid_out_once(opengl, tekla_model, monkeypatch):
     for camera, pose in views[:3] + views[5:8]:  # three cameras, two photos each
         renderer.render(camera, pose)
     assert len(calls) == 3
+
+
+def test_a_closed_renderer_leaves_the_others_drawing(opengl, tmp_path):
+    scene = Scene.from_model(coincident_walls(tmp_path))
+    pose = look_at([1.0, -8.0, 1.6], [0.0, 0.0, 1.4])
+    first, second = opengl.OpenGLRenderer(scene), opengl.OpenGLRenderer(scene)
+    before = second.render(CAMERAS[1], pose).element_index
+    first.close()  # its programs and buffers are its own: the second renderer's stay
+    np.testing.assert_array_equal(second.render(CAMERAS[1], pose).element_index, before)
+    assert (before >= 0).mean() > 0.1
+
+
+def test_opengl_renderers_share_the_ray_tables_of_their_distorted_full_silhouettes(opengl, tekla_model):
+    tables = camera_tables_for("opengl")
+    renderers = [get_renderer("opengl", Scene.from_model(tekla_model), tables) for _ in range(2)]
+    camera, pose = next((c, p) for c, p in zip(CAMERAS, site_poses(tekla_model, 4, 2), strict=False)
+                        if not c.is_pinhole)
+    counts = [r.full_silhouette_px(camera, pose, list(range(tekla_model.num_elements))) for r in renderers]
+    assert counts[0] == counts[1] and len(tables) == 1  # the second renderer built no tables of its own
+    tables.clear()
+    assert len(tables) == 0
 
 
 def test_no_egl_context_is_a_one_line_value_error(opengl, monkeypatch):

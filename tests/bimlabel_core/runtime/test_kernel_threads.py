@@ -8,7 +8,7 @@ import pytest
 
 from bimlabel_core.render.base import Scene, get_renderer
 from bimlabel_core.runtime import kernel_threads
-from bimlabel_core.runtime.kernel_threads import one_core_per_kernel, photo_compute_slot
+from bimlabel_core.runtime.kernel_threads import PhotoComputeSlots, one_core_per_kernel
 from tests.bimlabel_core.render.render_cases import CAMERAS, site_poses
 
 
@@ -58,24 +58,25 @@ def test_the_one_core_mode_is_per_thread_and_nests():
     seen = {}
 
     def other():
-        seen["other"] = getattr(kernel_threads._STATE, "one_core", False)
+        seen["other"] = getattr(kernel_threads._THREAD, "one_core", False)
 
     with one_core_per_kernel():
         with one_core_per_kernel():
             pass
-        assert kernel_threads._STATE.one_core
+        assert kernel_threads._THREAD.one_core
         thread = threading.Thread(target=other)
         thread.start()
         thread.join()
-    assert seen == {"other": False} and not kernel_threads._STATE.one_core
+    assert seen == {"other": False} and not kernel_threads._THREAD.one_core
 
 
 def test_a_photo_gets_all_cores_only_while_no_other_photo_computes(monkeypatch):
     monkeypatch.setattr(kernel_threads, "photos_share_cores", lambda: True)
+    slots = PhotoComputeSlots()
     entered, release, got = threading.Event(), threading.Event(), {}
 
     def first():
-        with photo_compute_slot() as all_cores:
+        with slots.slot() as all_cores:
             got["first"] = all_cores
             entered.set()
             release.wait(10)
@@ -83,22 +84,23 @@ def test_a_photo_gets_all_cores_only_while_no_other_photo_computes(monkeypatch):
     thread = threading.Thread(target=first)
     thread.start()
     entered.wait(10)
-    with photo_compute_slot() as all_cores:
+    with slots.slot() as all_cores:
         got["second"] = all_cores
-        got["second_one_core"] = kernel_threads._STATE.one_core
+        got["second_one_core"] = kernel_threads._THREAD.one_core
     release.set()
     thread.join()
-    with photo_compute_slot() as all_cores:
+    with slots.slot() as all_cores:
         got["third"] = all_cores
     assert got == {"first": True, "second": False, "second_one_core": True, "third": True}
 
 
 def test_without_sharing_photos_compute_one_at_a_time_with_all_cores(monkeypatch):
     monkeypatch.setattr(kernel_threads, "photos_share_cores", lambda: False)
+    slots = PhotoComputeSlots()
     inside, order = threading.Event(), []
 
     def first():
-        with photo_compute_slot() as all_cores:
+        with slots.slot() as all_cores:
             inside.set()
             order.append(("first", all_cores))
             threading.Event().wait(0.2)
@@ -107,7 +109,14 @@ def test_without_sharing_photos_compute_one_at_a_time_with_all_cores(monkeypatch
     thread = threading.Thread(target=first)
     thread.start()
     inside.wait(10)
-    with photo_compute_slot() as all_cores:
+    with slots.slot() as all_cores:
         order.append(("second", all_cores))
     thread.join()
     assert order == [("first", True), ("first done", True), ("second", True)]
+
+
+def test_the_photos_of_two_slot_objects_do_not_count_each_other(monkeypatch):
+    monkeypatch.setattr(kernel_threads, "photos_share_cores", lambda: True)
+    mine, other = PhotoComputeSlots(), PhotoComputeSlots()
+    with other.slot() as other_all_cores, mine.slot() as all_cores:
+        assert other_all_cores and all_cores

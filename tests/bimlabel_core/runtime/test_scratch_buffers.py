@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from bimlabel_core.render.base import Scene, get_renderer, visible_counts
+from bimlabel_core.render.base import Scene, camera_tables_for, get_renderer, visible_counts
 from bimlabel_core.runtime.scratch_buffers import ScratchBuffers
 from tests.bimlabel_core.render.render_cases import CAMERAS, site_poses
 
@@ -49,16 +49,18 @@ def test_a_render_without_depth_draws_the_same_index_and_keeps_no_depth(schepend
 
 
 def test_cleared_buffers_and_forgotten_ray_tables_are_made_again_the_same(schependomlaan_model):
-    from bimlabel_core.render import numba_zbuffer
-
-    renderer = get_renderer("numba", Scene.from_model(schependomlaan_model))
+    tables = camera_tables_for("numba")
+    renderer = get_renderer("numba", Scene.from_model(schependomlaan_model), tables)
+    other = get_renderer("numba", Scene.from_model(schependomlaan_model, priority=None), tables)
     scratch = ScratchBuffers()
     camera, pose = CAMERAS[1], site_poses(schependomlaan_model, 4, 2)[0]
     before = renderer.render(camera, pose, scratch).element_index.copy()
-    assert scratch.nbytes > 0 and len(numba_zbuffer._RAYS._entries) > 0
+    assert scratch.nbytes > 0 and len(tables) == 1
+    other.render(camera, pose, ScratchBuffers())
+    assert len(tables) == 1  # a second renderer of the same camera builds no tables of its own
     scratch.clear()
-    numba_zbuffer.forget_cameras()
-    assert scratch.nbytes == 0 and not numba_zbuffer._RAYS._entries and not numba_zbuffer._GRIDS._entries
+    tables.clear()
+    assert scratch.nbytes == 0 and len(tables) == 0
     again = renderer.render(camera, pose, scratch).element_index
     np.testing.assert_array_equal(again, before)
-    assert scratch.nbytes > 0 and len(numba_zbuffer._RAYS._entries) == 1
+    assert scratch.nbytes > 0 and len(tables) == 1

@@ -1,11 +1,12 @@
-"""Photos on S3 through fsspec (s3fs), against moto's S3 server on 127.0.0.1 (a real HTTP S3 endpoint)."""
+"""Photos and inputs on S3 through fsspec (s3fs), against moto's S3 server on 127.0.0.1 (a real HTTP S3 endpoint)."""
 
 import json
 import socket
 
 import pytest
 
-from bimlabel_core.storage.fetch import fetch_files, list_images
+from bimlabel_core.storage.inputs import fetch_location, fingerprint_path
+from bimlabel_core.storage.photos import RemoteFile, fetch_files, list_images
 
 FAST = {"retries": 2, "backoff_s": (0.1, 0.2)}
 
@@ -50,8 +51,6 @@ def test_photos_on_s3_are_listed_fetched_once_and_a_missing_one_fails_alone(s3_s
         assert (tmp_path / "dest" / name.split("/", 1)[1]).read_bytes() == data
     again = fetch_files(files, url, tmp_path / "dest", s3_server, **FAST)
     assert again.fetched == () and again.bytes_fetched == 0
-    from bimlabel_core.storage.fetch import RemoteFile
-
     missing = fetch_files([RemoteFile("IMG_999.jpg", 10)], url, tmp_path / "dest", s3_server, **FAST)
     assert [name for name, _ in missing.failed] == ["IMG_999.jpg"]
 
@@ -74,8 +73,6 @@ def test_a_missing_bucket_or_folder_and_an_unreachable_endpoint_are_one_line_err
 
 def test_an_s3_object_and_prefix_are_revalidated_by_etag(s3_server, bucket, tmp_path):
     import s3fs
-
-    from bimlabel_core.storage.fetch import fetch_location, fingerprint_path
 
     fs = s3fs.S3FileSystem(skip_instance_cache=True, **s3_server)
     fs.pipe("photos-bucket/inputs/as_built.csv", b"GlobalId,status\nA,built\n")

@@ -1,4 +1,4 @@
-"""Photos on SFTP through fsspec (paramiko), against an SFTP server on 127.0.0.1 (tests/sftp_server.py)."""
+"""Photos and inputs on SFTP through fsspec (paramiko), against an SFTP server on 127.0.0.1 (tests/sftp_server.py)."""
 
 import logging
 import os
@@ -6,7 +6,9 @@ import time
 
 import pytest
 
-from bimlabel_core.storage.fetch import RemoteFile, StorageError, fetch_files, fetch_location, list_images
+from bimlabel_core.storage.errors import StorageError
+from bimlabel_core.storage.inputs import fetch_location
+from bimlabel_core.storage.photos import RemoteFile, fetch_files, list_images
 
 FAST = {"retries": 2, "backoff_s": (0.1, 0.2)}
 
