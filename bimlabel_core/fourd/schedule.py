@@ -155,6 +155,15 @@ def has_ifc_schedule(ifc_file) -> bool:
     return any(_ifc_element_tasks(file, "schedule").values())
 
 
+def ifc_schedule_or_none(ifc_file, times: TaskTimes = "schedule") -> Schedule | None:
+    """The file's own 4D data (schedule_from_ifc), or None when it links no dated IfcTask to an element:
+    a model without 4D data is not an error, its elements are then all due (load_schedule)."""
+    _check_times(times)
+    file, name = _as_ifc(ifc_file)
+    tasks = _ifc_element_tasks(file, times)
+    return _schedule(tasks, name) if any(tasks.values()) else None
+
+
 def schedule_from_ifc(ifc_file, times: TaskTimes = "schedule") -> Schedule:
     """Tasks of every element linked to an IfcTask, by IfcRelAssignsToProduct (task -> the product it
     outputs, as ifcopenshell.api and the buildingSMART samples write it) or IfcRelAssignsToProcess
@@ -468,8 +477,7 @@ def load_schedule(schedule_csv: str | os.PathLike | None, ifc_paths: Sequence[st
     else None (everything is due)."""
     if schedule_csv is not None:
         return read_schedule_csv(schedule_csv)
-    per_file = [(_ifc_element_tasks(_as_ifc(path)[0], "schedule"), Path(path).name) for path in ifc_paths]
-    found = [_schedule(tasks, name) for tasks, name in per_file if any(tasks.values())]
+    found = [schedule for path in ifc_paths if (schedule := ifc_schedule_or_none(path)) is not None]
     return merge_schedules(found) if found else None
 
 

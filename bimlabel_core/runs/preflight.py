@@ -130,7 +130,7 @@ def _check_ifc_files(site: Site, paths: list[str], config, cache: Path) -> None:
     schedule.csv, the schedule cache a table or finding made from them)."""
     from bimlabel_core.bim.ifc_model import IngestSettings, ZipLimits, open_ifc
     from bimlabel_core.bim.model_cache import model_cache_folder
-    from bimlabel_core.fourd.schedule import schedule_from_ifc
+    from bimlabel_core.fourd.schedule import ifc_schedule_or_none
 
     folder = model_cache_folder(paths, IngestSettings(categories=config), cache / "models")  # as the run keys it
     if (folder / "meta.json").is_file() and (site.schedule or _schedule_cached(cache, folder.name)):
@@ -139,7 +139,7 @@ def _check_ifc_files(site: Site, paths: list[str], config, cache: Path) -> None:
     for path in paths:
         model = open_ifc(path, limits)
         if not site.schedule:
-            parsed(path, "4D schedule (IfcTask, IfcTaskTime)", lambda model=model: schedule_from_ifc(model))
+            parsed(path, "4D schedule (IfcTask, IfcTaskTime)", lambda model=model: ifc_schedule_or_none(model))
 
 
 def _schedule_cached(cache: Path, ifc_digest: str) -> bool:

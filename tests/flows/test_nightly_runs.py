@@ -1,6 +1,7 @@
 """Nightly runs that stay correct, through the command line: bad input refused before anything is
 written, overlapping runs into one output, what killed runs leave behind, unexpected errors."""
 
+import json
 import os
 import re
 import shutil
@@ -229,3 +230,16 @@ def test_failed_runs_tracebacks_go_to_the_log_file_not_the_terminal(tmp_path, mo
     assert "Finished in state Failed" in shown and "an error of our own" in shown
     assert log.hint() == f" (details in {log.path})"
     assert "Traceback" in log.path.read_text() and "next tuesday" in log.path.read_text()
+
+
+def test_a_site_without_a_schedule_whose_model_holds_no_4d_data_labels_every_element_as_due(truth_site, tmp_path):
+    site = site_copy(truth_site, tmp_path / "site")
+    text = site.read_text()
+    site.write_text(text.replace('schedule = "schedule.csv"\n', ""))
+    assert 'schedule = "schedule.csv"' in text and "schedule" not in site.read_text()
+    out = tmp_path / "out"
+    result = bimlabel("label", site, "--out", out, "--quiet", "--date", "2026-04-15")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(next(out.glob("*/report/run.json")).read_text())
+    (observation,) = report["observations"]
+    assert list(observation["element_states"]) == ["no_schedule"] and observation["labels"] > 0  # all due
