@@ -17,6 +17,10 @@ BATCH_VERSION = 2
 checked to decode), so folders of older code are labelled again."""
 
 
+CameraRow = tuple[str, str, int, int, tuple[float, ...], tuple[tuple[float, ...], ...]]
+"""A photo's row of a camera table as plain values: (name, model, width, height, params, cam_from_world)."""
+
+
 @dataclass(frozen=True)
 class LabelJob:
     """One batch: which photos, from which model, poses and element states, with which settings."""
@@ -54,10 +58,9 @@ class LabelJob:
     photo_versions: tuple[tuple[str, str], ...] = ()
     """(photo name, "size:modified time" as listed) of the batch's photos: a photo replaced in its
     folder (or on the server) labels its batch again (its decode check, overlay and crops)."""
-
     camera_rows: tuple[CameraRow, ...] = ()
-    """The rows of the batch's photos in the camera table (camera_rows_by_name), in the table's order:
-    part of the cache key, so that a changed pose or lens labels the batch again."""
+    """The rows of the batch's photos in the camera table (camera_rows_by_name): part of the cache key,
+    in the order of image_names, so that a changed pose or lens labels the batch again."""
 
     def cache_key(self) -> str:
         """Hash of everything the output depends on (file contents, not their paths or mtimes)."""
@@ -81,10 +84,6 @@ class LabelJob:
             raise ValueError(f"{self.cameras_path}: the batch's job has no camera row for "
                              f"{', '.join(sorted(missing))}")
         return rows
-
-
-CameraRow = tuple[str, str, int, int, tuple[float, ...], tuple[tuple[float, ...], ...]]
-"""A photo's row of a camera table as plain values: (name, model, width, height, params, cam_from_world)."""
 
 
 def camera_rows_by_name(cameras_path: str | Path) -> dict[str, CameraRow]:

@@ -150,7 +150,7 @@ class LabellingState:
         with self._lock:
             self._models.clear()
             self._renderers.clear()
-            ray_tables, self._ray_tables = [t for t in self._ray_tables.values() if t is not None], {}
+            ray_tables = [tables for tables in self._ray_tables.values() if tables is not None]
         with self._tables_lock:
             self._camera_tables.clear()
         for scratch in self._scratch:

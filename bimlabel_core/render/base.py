@@ -141,8 +141,7 @@ def get_renderer(name: str, scene: Scene, camera_tables: object | None = None) -
     """The backend called `name`, prepared for `scene`; its module is imported only now. camera_tables:
     per-camera tables to share with other renderers of the backend (camera_tables_for), or None for the
     renderer's own."""
-    _, class_name = BACKENDS[_check_backend(name)].split(":")
-    backend = getattr(_backend_module(name), class_name)
+    backend = getattr(_backend_module(name), BACKENDS[name].split(":")[1])  # _backend_module checks the name
     return backend(scene) if camera_tables is None else backend(scene, camera_tables=camera_tables)
 
 

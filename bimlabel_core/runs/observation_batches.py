@@ -21,7 +21,9 @@ class PhotoBatch:
     name: str
     """``<site>-<date>-<k>``, k the batch's number from 0000: its task runs are named by it."""
     job: LabelJob
-    """What labelling it takes; its cache key names the batch's folder."""
+    """What labelling it takes."""
+    folder: str
+    """Its folder in the cache, named by the job's cache key (LabelJob.batch_folder)."""
     photos: tuple[RemoteFile, ...]
     """Its photos as the image source listed them (what fetching it downloads)."""
     labelled: bool
@@ -56,7 +58,7 @@ class ObservationBatches:
     @property
     def labelled_folders(self) -> list[str]:
         """The folders of the batches an earlier run labelled, in batch order."""
-        return [str(batch.job.batch_folder(self.batches_dir)) for batch in self.batches if batch.labelled]
+        return [batch.folder for batch in self.batches if batch.labelled]
 
     def in_order(self, earlier: Sequence[dict], labelled: Sequence[dict]) -> list[dict]:
         """Batch results in batch order, from those of :attr:`labelled_folders` (`earlier`) and of
@@ -102,8 +104,10 @@ def observation_batches(site_name: str, observation: Observation, labels: LabelS
                        photo_versions=tuple((n, f"{by_name[n].size}:{by_name[n].modified_us}") for n in batch),
                        camera_rows=tuple(row for name, row in rows.items() if name in wanted))
         photos = tuple(by_name[n] for n in batch)
-        labelled = is_labelled_batch(job.batch_folder(batches_dir)) and (
+        folder = job.batch_folder(batches_dir)
+        labelled = is_labelled_batch(folder) and (
             not remote or all(is_fetched(photo, images_dir) for photo in photos))
-        batches.append(PhotoBatch(f"{site_name}-{date}-{start // render.batch_size:04d}", job, photos, labelled))
+        batches.append(PhotoBatch(f"{site_name}-{date}-{start // render.batch_size:04d}", job, str(folder), photos,
+                                  labelled))
     missing = tuple((name, "photo missing on the image source") for name in posed if name not in by_name)
     return ObservationBatches(date, tuple(batches), missing, len(posed), images_dir, remote, str(batches_dir))
