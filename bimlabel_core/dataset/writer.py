@@ -29,7 +29,7 @@ from array import array
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Any, get_args
 
 from bimlabel_core.config.site import (
     SPLITS,
@@ -41,6 +41,7 @@ from bimlabel_core.config.site import (
     SplitBy,
     SplitSettings,
 )
+from bimlabel_core.dataset.placement import PlaceMode, is_copy_of, place_image
 from bimlabel_core.files.atomic_files import (
     replace_folder,
     temporary_name,
@@ -100,7 +101,7 @@ class _Batch:
     folder: Path
     date: str
     images_dir: Path
-    photo_mode: Literal["copy", "symlink", "link"]
+    photo_mode: PlaceMode
 
 
 def write_dataset(site: str, observations: list[dict], settings: DatasetSettings, site_out: Path) -> dict:
@@ -252,8 +253,6 @@ class _BatchRecords:
 
 def _place_files(batch: _Batch, name: str, split: str, staging: Path, previous: Path) -> bool:
     """The photo, its label PNGs, overlay and crops into staging; whether it has an overlay."""
-    from bimlabel_core.dataset.placement import place_image
-
     date, dataset = batch.date, staging / "dataset"
     _place_photo(batch.images_dir / name, dataset / split / date / name, batch.photo_mode,
                  [previous / s / date / name for s in SPLITS])
@@ -273,12 +272,10 @@ def _place_files(batch: _Batch, name: str, split: str, staging: Path, previous: 
     return has_overlay
 
 
-def _place_photo(photo: Path, dst: Path, mode: Literal["copy", "symlink", "link"], earlier: list[Path]) -> None:
+def _place_photo(photo: Path, dst: Path, mode: PlaceMode, earlier: list[Path]) -> None:
     """The photo at dst; in "copy" mode a hard link to an unchanged copy of it among `earlier` (the
     dataset in place, the copy is the dataset's own file) when there is one, so a rebuild copies only
     new or changed photos."""
-    from bimlabel_core.dataset.placement import is_copy_of, place_image
-
     for copy in earlier if mode == "copy" else []:
         if is_copy_of(copy, photo):
             try:

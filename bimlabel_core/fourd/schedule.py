@@ -158,10 +158,7 @@ def has_ifc_schedule(ifc_file) -> bool:
 def ifc_schedule_or_none(ifc_file, times: TaskTimes = "schedule") -> Schedule | None:
     """The file's own 4D data (schedule_from_ifc), or None when it links no dated IfcTask to an element:
     a model without 4D data is not an error, its elements are then all due (load_schedule)."""
-    _check_times(times)
-    file, name = _as_ifc(ifc_file)
-    tasks = _ifc_element_tasks(file, times)
-    return _schedule(tasks, name) if any(tasks.values()) else None
+    return _ifc_schedule(*_as_ifc(ifc_file), times)
 
 
 def schedule_from_ifc(ifc_file, times: TaskTimes = "schedule") -> Schedule:
@@ -178,12 +175,17 @@ def schedule_from_ifc(ifc_file, times: TaskTimes = "schedule") -> Schedule:
     nested tasks. IFC2X3 times come from IfcScheduleTimeControl (IfcRelAssignsTasks.TimeForTask).
     A task is temporary when its ObjectType is "TEMPORARY". ValueError when nothing is linked.
     """
-    _check_times(times)
     file, name = _as_ifc(ifc_file)
-    tasks = _ifc_element_tasks(file, times)
-    if not any(tasks.values()):
+    schedule = _ifc_schedule(file, name, times)
+    if schedule is None:
         raise ValueError(f"{name}: the file holds no 4D data (no dated IfcTask linked to an element)")
-    return _schedule(tasks, name)
+    return schedule
+
+
+def _ifc_schedule(file, name: str, times: TaskTimes) -> Schedule | None:
+    _check_times(times)
+    tasks = _ifc_element_tasks(file, times)
+    return _schedule(tasks, name) if any(tasks.values()) else None
 
 
 def _ifc_element_tasks(file, times: TaskTimes) -> dict[str, list[Task]]:
