@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 from bench.common import write_result
+from bimlabel_core.files.user_cache import CACHE_ENV
 from bimlabel_core.synth.demo_site import DemoSettings, make_demo_site
 
 REPO = Path(__file__).resolve().parents[1]
@@ -92,7 +93,7 @@ def bench_dask_runner(quick: bool = False) -> Path:
     with tempfile.TemporaryDirectory(prefix="bimlabel-bench-dask-") as folder:
         folder = Path(folder)
         site = make_demo_site(folder / "site", settings, run_sfm=False)["truth"]
-        env = {**os.environ, "PREFECT_HOME": str(folder / "prefect")}
+        env = {**os.environ, "PREFECT_HOME": str(folder / "prefect"), CACHE_ENV: str(folder / "user-cache")}
         env.pop("PREFECT_API_URL", None)
         _label(site, folder / "warm-up", "threads", env)  # database, numba caches
         times: dict[str, list[float]] = {"threads": [], "dask": []}
@@ -102,7 +103,8 @@ def bench_dask_runner(quick: bool = False) -> Path:
         annotations = [_digest(folder / f"{r}-0" / "demo_truth" / "dataset" / "annotations") for r in times]
         cache = folder / "threads-0" / "demo_truth" / "cache"
         date = settings.dates[-1]
-        cold = subprocess.run([sys.executable, "-c", COLD_PROCESS, str(next((cache / "models").iterdir())),
+        model_folder = next(p for p in (folder / "user-cache" / "models").glob("bim-*") if p.is_dir())
+        cold = subprocess.run([sys.executable, "-c", COLD_PROCESS, str(model_folder),
                                str(cache / "observations" / date / "states.parquet"),
                                str(cache / "observations" / date / "cameras.parquet")],
                               env=env, cwd=REPO, capture_output=True, text=True, timeout=600, check=True)

@@ -1,13 +1,15 @@
 """The paper's workload end to end: `bimlabel label` on a generated site with photos on a real SMB share.
 
 A ~100k-triangle frame model, N photos of 5472 x 3648 on smbd at 127.0.0.1 (1,300, or 130 with quick),
-one OPENCV camera, everything due. Measured per run of the CLI (a subprocess): wall time, photos/s,
-bytes fetched, CPU time and peak memory of its process tree, and Prefect's task timings read from the
-run's own API database (a private PREFECT_HOME). Runs: a small site (a tenth of the photos: memory
-against image count, and a warm-up), the full site, reruns with nothing changed, other batch sizes.
-A run that fails is recorded (failed_attempts, with its log's error lines) and repeated in a clean
-folder. Then, on the fetched photos: a profile of a few photos per core function, and the same photos labelled
-by 1, 2 and 4 concurrent jobs (the flow runs batches on a 4-thread pool).
+one OPENCV camera, everything due; and the same site with a camera of its own per photo (COLMAP's
+default; four lens models in turn) beside it (issue #20: within 1.25x). Measured per run of the CLI (a
+subprocess): wall time, photos/s, bytes fetched, CPU time and peak memory of its process tree, and
+Prefect's task timings read from the run's own API database (a private PREFECT_HOME). Runs: a small
+site (a tenth of the photos: memory against image count, and a warm-up), the full site, reruns with
+nothing changed, the full site with its own cameras, other batch sizes. A run that fails is recorded
+(failed_attempts, with its log's error lines) and repeated in a clean folder. Then, on the fetched
+photos: a profile of a few photos per core function, and the same photos labelled by 1, 2 and 4
+concurrent jobs (the flow runs batches on a 4-thread pool).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.camera_per_photo import own_cameras
 from bench.common import write_result
 from bench.pipeline_site import (
     OBSERVATION_DATE,
@@ -44,6 +47,7 @@ from bench.pipeline_site import (
     write_reconstruction,
     write_site_file,
 )
+from bimlabel_core.files.user_cache import CACHE_ENV
 
 REPO = Path(__file__).resolve().parents[1]
 SITE_NAME = "bench"
@@ -84,10 +88,12 @@ def bench_pipeline(quick: bool = False, batch_sizes: tuple[int, ...] | None = No
             jpeg.unlink()
             url = server.url(SITE_NAME, OBSERVATION_DATE)
             sites = {}
-            for label, count in (("small", small.photos), ("full", photos)):
+            own = own_cameras(photos, spec.width, spec.height)  # a camera of its own per photo
+            for label, count in (("small", small.photos), ("full", photos), ("full_own", photos)):
                 folder = work / f"site-{label}"
                 shutil.copytree(model.parent, folder / "model")
-                sparse = write_reconstruction(folder / "sparse", camera_of(spec), names[:count], poses[:count])
+                cameras = own if label == "full_own" else camera_of(spec)
+                sparse = write_reconstruction(folder / "sparse", cameras, names[:count], poses[:count])
                 sites[label] = write_site_file(folder, SITE_NAME, folder / "model" / model.name, url, sparse,
                                                server.username, PASSWORD_ENV)
             env = _run_env(server.password, work / "prefect-home")
@@ -119,6 +125,8 @@ def bench_pipeline(quick: bool = False, batch_sizes: tuple[int, ...] | None = No
             shutil.rmtree(work / "out-small", ignore_errors=True)
             main = run("fresh", "full", "out", attempts=3 if quick else 1)
             run("rerun", "full", "out", quiet=True)
+            own_run = run("fresh_own_cameras", "full_own", "out-own", attempts=3 if quick else 1)
+            shutil.rmtree(work / "out-own", ignore_errors=True)
             spread = names[::max(1, photos // CONCURRENCY_PHOTOS)][:CONCURRENCY_PHOTOS]
             result["code_at_profile"] = code_version()
             result["label_profile"] = profile_label_batch(work / "out" / SITE_NAME, spread[::2])
@@ -132,6 +140,8 @@ def bench_pipeline(quick: bool = False, batch_sizes: tuple[int, ...] | None = No
         versions = sorted({r["code"] for r in runs.values()})
         result["code"] = {"versions": versions, "changed_during_benchmark": len(versions) > 1}
         result["labels_per_photo"] = round(main["labels"] / max(1, main["labelled_photos"]), 1)
+        result["own_cameras_over_shared_camera"] = {  # goal (issue #20): <= 1.25
+            "wall": round(own_run["wall_s"] / main["wall_s"], 3), "lens_models": sorted({c.model for c in own})}
         equal = runs["small_batch_4"] if quick else runs["small"]
         result["memory_vs_images"] = {
             "label_phase_4_concurrent_batches_mb": {str(small.photos): equal["peak_tree_rss_mb"],
@@ -153,7 +163,8 @@ def _run_env(password: str, prefect_home: Path) -> dict:
     one else's runs in it), and no PREFECT_API_URL (the default: an ephemeral local API)."""
     prefect_home.mkdir(parents=True, exist_ok=True)
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
-    return {**env, PASSWORD_ENV: password, "PREFECT_HOME": str(prefect_home), "PYTHONUNBUFFERED": "1"}
+    return {**env, PASSWORD_ENV: password, "PREFECT_HOME": str(prefect_home), "PYTHONUNBUFFERED": "1",
+            CACHE_ENV: str(prefect_home.parent / "user-cache")}
 
 
 def _inspect(model: Path) -> dict:
@@ -382,7 +393,8 @@ def _label_job(site_out: Path, names: list[str], overlays: int = 0):
     cache = site_out / "cache"
     folder = cache / "observations" / OBSERVATION_DATE
     rows = camera_rows_by_name(folder / "cameras.parquet")
-    return LabelJob(model_folder=str(next((cache / "models").glob("bim-*"))),
+    models = site_out.parents[1] / "user-cache" / "models"  # _run_env's user cache, beside the output folders
+    return LabelJob(model_folder=str(next(p for p in models.glob("bim-*") if p.is_dir())),
                     states_path=str(folder / "states.parquet"), cameras_path=str(folder / "cameras.parquet"),
                     image_names=tuple(names), images_dir=str(cache / "images" / OBSERVATION_DATE),
                     observation_date=OBSERVATION_DATE, site=SITE_NAME, categories=CategoryConfig().categories,

@@ -18,6 +18,7 @@ BENCHES = {
     "prefect_overhead": "bench.prefect_overhead:bench_prefect_overhead",
     "startup": "bench.startup:bench_startup",
     "dask": "bench.dask_runner:bench_dask_runner",
+    "camera_per_photo": "bench.camera_per_photo:bench_camera_per_photo",
     "accuracy": "bench.accuracy:bench_accuracy",
     "pipeline": "bench.pipeline:bench_pipeline",
 }

@@ -135,7 +135,7 @@ def _label_site(site, site_out: Path, dates: list[str] | None, backend: str | No
     ifc_paths = [local_input(p, site, cache, Path(p).name) for p in site.ifc]
     zip_limits = ZipLimits(site.model.ifczip_max_bytes, site.model.ifczip_max_ratio)
     model_folder = load_model_folder(ifc_paths, IngestSettings(categories=config, zip_limits=zip_limits),
-                                     str(cache / "models"))
+                                     site.cache)
     schedule_path = local_input(site.schedule, site, cache, "schedule.csv") if site.schedule else None
     schedule = site_schedule(schedule_path, ifc_paths, model_folder, str(cache))
     backend = backend or site.render.backend

@@ -66,3 +66,19 @@ def private_prefect_home(tmp_path_factory):
             os.environ.pop(key, None)
         else:
             os.environ[key] = value
+
+
+@pytest.fixture(scope="session", autouse=True)
+def private_user_cache(tmp_path_factory):
+    """Runs in tests share a model cache of their own (BIMLABEL_CACHE_DIR), never the user's
+    ~/.cache/bimlabel; subprocesses (the `bimlabel` command line) inherit it through the environment."""
+    from bimlabel_core.files.user_cache import CACHE_ENV
+
+    folder = tmp_path_factory.mktemp("user-cache")
+    previous = os.environ.get(CACHE_ENV)
+    os.environ[CACHE_ENV] = str(folder)
+    yield folder
+    if previous is None:
+        os.environ.pop(CACHE_ENV, None)
+    else:
+        os.environ[CACHE_ENV] = previous

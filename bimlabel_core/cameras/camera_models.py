@@ -251,10 +251,32 @@ def pixel_grid_rays(camera: Camera, margin_px: tuple[int, int] = (0, 0), dtype: 
     mx, my = (int(m) for m in margin_px)
     if mx < 0 or my < 0 or (mx, my) != tuple(margin_px):
         raise ValueError(f"margin_px must be two non-negative integers, got {margin_px!r}")
-    if np.dtype(dtype) not in (np.float32, np.float64):
-        raise ValueError(f"pixel_grid_rays: dtype must be float32 or float64, got {np.dtype(dtype)}")
     cols = np.arange(camera.width + 2 * mx, dtype=np.float64) - mx + 0.5
     rows = np.arange(camera.height + 2 * my, dtype=np.float64) - my + 0.5
+    return grid_rays(camera, cols, rows, dtype)
+
+
+def grid_rays(camera: Camera, cols_px: npt.ArrayLike, rows_px: npt.ArrayLike, dtype: npt.DTypeLike = np.float64
+              ) -> np.ndarray:
+    """Normalised image-plane coordinates (x/z, y/z) of the pixel positions of a grid of columns and rows.
+
+    Parameters
+    ----------
+    camera : Camera
+    cols_px, rows_px : (w,), (h,) float
+        Pixel coordinates [px] of the grid's columns and rows (a pixel centre is at k + 0.5).
+    dtype : float32 or float64
+        Output dtype; the computation is float64 (in chunks of rows where it needs temporaries).
+
+    Returns
+    -------
+    (h, w, 2) dtype
+        Element [r, c] is ``cam_from_img`` of (cols_px[c], rows_px[r]); NaN where undefined.
+    """
+    if np.dtype(dtype) not in (np.float32, np.float64):
+        raise ValueError(f"grid_rays: dtype must be float32 or float64, got {np.dtype(dtype)}")
+    cols = np.ascontiguousarray(cols_px, np.float64)
+    rows = np.ascontiguousarray(rows_px, np.float64)
     out = np.empty((rows.size, cols.size, 2), dtype=dtype)
     if camera.is_pinhole or camera.model in _PLANAR_POLYNOMIAL:
         fx, fy, cx, cy = _intrinsics(camera)
@@ -268,7 +290,7 @@ def pixel_grid_rays(camera: Camera, margin_px: tuple[int, int] = (0, 0), dtype: 
             with _KERNEL_LOCK:
                 undistort_grid_kernel(stages, xs, ys, out)
         return out
-    step = max(1, _CHUNK_PIXELS // cols.size)
+    step = max(1, _CHUNK_PIXELS // max(cols.size, 1))
     for start in range(0, rows.size, step):
         pixels = np.stack(np.broadcast_arrays(cols[None, :], rows[start:start + step, None]), axis=-1)
         rays = _checked_rays(camera, pixels.reshape(-1, 2))

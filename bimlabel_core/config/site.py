@@ -165,9 +165,9 @@ class RenderSettings:
     """IFC file names whose elements win depth ties first (in this order), then the site's `ifc` order:
     for elements modelled twice in federated models (e.g. window frames in two trades' files)."""
     tie_tolerance_m: float = 0.001
-    """Surfaces along one ray within this depth of the nearest (coincident faces of elements modelled
-    twice, as in federated models) are a tie, decided by `prefer` / file order, so the label cannot
-    flip between them under a tiny pose change; metres."""
+    """Copies of one element in two files (render.depth_ties.copy_groups) whose surfaces lie within this
+    distance of each other are a tie, decided by `prefer` / file order, so the label cannot flip between
+    them under a tiny pose change; metres. Distinct elements are ordered by exact depth."""
 
 
 @dataclass(frozen=True)
@@ -191,6 +191,23 @@ class ModelConfig:
     """An .ifczip member expanding beyond this many bytes is refused (site file: ``ifczip_max_mb``, MiB)."""
     ifczip_max_ratio: float = 200.0
     """...nor one whose expanded size exceeds this multiple of its compressed size (a zip bomb)."""
+
+
+@dataclass(frozen=True)
+class CacheSettings:
+    """``[cache]``: the model cache that every run of the user shares (bimlabel_core.files.user_cache)."""
+
+    folder: str | None = None
+    """The user cache folder, an absolute local path (the models go in ``<folder>/models/``); None: the
+    environment's ``BIMLABEL_CACHE_DIR``, else the platform's user cache folder
+    (``platformdirs.user_cache_dir("bimlabel")``, on Linux ``$XDG_CACHE_HOME/bimlabel`` or ``~/.cache/bimlabel``)."""
+    size_limit_gb: float = 20.0
+    """The most the model cache holds, GB (10^9 bytes); beyond it, writing a new model removes the least
+    recently used ones that no run is using."""
+
+    @property
+    def size_limit_bytes(self) -> int:
+        return int(self.size_limit_gb * 1e9)
 
 
 @dataclass(frozen=True)
@@ -218,6 +235,8 @@ class Site:
     """``[dataset]``: how the dataset folder gets the photos."""
     model: ModelConfig = ModelConfig()
     """``[model]``: limits on reading the IFC files."""
+    cache: CacheSettings = CacheSettings()
+    """``[cache]``: where the user's model cache lies and how much it may hold."""
 
     @property
     def base_dir(self) -> Path:
@@ -242,7 +261,8 @@ class Site:
 
 
 TOP_LEVEL_KEYS = ("name", "ifc", "schedule", "categories", "storage", "observations", "labels", "split",
-                  "render", "dataset", "model")
+                  "render", "dataset", "model", "cache")
+CACHE_KEYS = ("folder", "size_limit_gb")
 DATASET_KEYS = ("photos",)
 MODEL_KEYS = ("ifczip_max_mb", "ifczip_max_ratio")
 OBSERVATION_KEYS = ("date", "images", "reconstruction", "as_built", "registration")
@@ -290,6 +310,7 @@ def read_site(path: str | os.PathLike[str]) -> Site:
         render=_render(ctx, data.get("render", {})),
         dataset=_dataset(ctx, data.get("dataset", {})),
         model=_model(ctx, data.get("model", {})),
+        cache=_cache(ctx, data.get("cache", {})),
     )
 
 
@@ -486,6 +507,18 @@ def _model(ctx: _Context, value: Any) -> ModelConfig:
     max_mb = _int(ctx, value, "model", "ifczip_max_mb", ModelConfig.ifczip_max_bytes // MIB, minimum=1)
     max_ratio = _int(ctx, value, "model", "ifczip_max_ratio", int(ModelConfig.ifczip_max_ratio), minimum=1)
     return ModelConfig(ifczip_max_bytes=max_mb * MIB, ifczip_max_ratio=float(max_ratio))
+
+
+def _cache(ctx: _Context, value: Any) -> CacheSettings:
+    ctx.check_keys(value, "cache", CACHE_KEYS)
+    folder = value.get("folder")
+    if folder is not None and (not isinstance(folder, str) or is_url(folder)):
+        raise ctx.error("cache.folder", f"expected a local folder, got {folder!r} (the cache is never remote)")
+    limit = value.get("size_limit_gb", CacheSettings.size_limit_gb)
+    if not _is_number(limit) or not math.isfinite(limit) or limit <= 0:
+        raise ctx.error("cache.size_limit_gb", f"expected a positive number of GB, got {limit!r}")
+    return CacheSettings(folder=None if folder is None else ctx.location(folder, "cache.folder"),
+                         size_limit_gb=float(limit))
 
 
 def _labels(ctx: _Context, value: Any) -> LabelSettings:

@@ -12,9 +12,10 @@ from bimlabel_core.config.site import LabelSettings, RenderSettings
 from bimlabel_core.files.digests import digest_of, file_digest
 from bimlabel_core.render.base import DEFAULT_AMODAL_MARGIN
 
-BATCH_VERSION = 2
+BATCH_VERSION = 3
 """Bump when what a batch folder holds changes (2: files named by the whole photo name, every photo
-checked to decode), so folders of older code are labelled again."""
+checked to decode; 3: thin layers of distinct elements ordered by exact depth, render.depth_ties), so
+folders of older code are labelled again."""
 
 
 CameraRow = tuple[str, str, int, int, tuple[float, ...], tuple[tuple[float, ...], ...]]
@@ -46,7 +47,7 @@ class LabelJob:
     amodal_margin: float = DEFAULT_AMODAL_MARGIN
     """Canvas margin of the full silhouettes, a fraction of the image size on each side."""
     tie_tolerance_m: float = RenderSettings.tie_tolerance_m
-    """[render] tie_tolerance_m: surfaces this close along a ray are a tie, metres."""
+    """[render] tie_tolerance_m: copies of one element whose surfaces lie this close are a tie, metres."""
     prefer: tuple[str, ...] = RenderSettings.prefer
     """[render] prefer: IFC files whose elements win depth ties first (render.file_priority)."""
     overlay_names: tuple[str, ...] = ()

@@ -22,14 +22,16 @@ import numpy.typing as npt
 from bimlabel_core.cameras.camera_models import Camera, unsupported_for_rendering
 from bimlabel_core.config.site import RenderSettings
 from bimlabel_core.render import BACKENDS
+from bimlabel_core.render.depth_ties import coordinate_noise_m, copy_groups, element_boxes
 from bimlabel_core.runtime.scratch_buffers import ScratchBuffers
 
 NEAR_M = 1e-4
 """Surfaces closer to the camera centre than this (z, metres) are not drawn."""
 TIE_TOLERANCE_M = RenderSettings.tie_tolerance_m
-"""Surfaces along one ray within this depth of the nearest (coincident faces of elements modelled twice,
-as in federated models) are a tie: the element of best (lowest) priority wins, so the label cannot
-flip between them under a tiny pose change. Metres; the site file's default ([render] tie_tolerance_m)."""
+"""Copies of one element in two files (depth_ties.copy_groups) tie when their surfaces lie
+within this depth along a ray: the element of best (lowest) priority wins, so the label cannot flip
+between them under a tiny pose change. Metres; the site file's default ([render] tie_tolerance_m). The
+whole rule, coincident surfaces included, is depth_ties'."""
 DEFAULT_AMODAL_MARGIN = 1.0
 """Canvas margin for full silhouettes, as a fraction of the image size on each side (bop_toolkit: 1.0)."""
 
@@ -48,6 +50,9 @@ class Scene:
     """(n_elements,) int32 rank per element for depth ties, lower wins, equal ranks: nearer wins;
     None: all equal (plain nearest surface)."""
     tie_tolerance_m: float = TIE_TOLERANCE_M
+    copy_group: npt.NDArray[np.int32] | None = None
+    """(n_elements,) int32 copy group per element (depth_ties.copy_groups): surfaces of one group within
+    tie_tolerance_m along a ray tie; None: every element is its own group."""
 
     @classmethod
     def from_model(cls, model, element_mask: npt.NDArray[np.bool_] | None = None,
@@ -55,16 +60,20 @@ class Scene:
                    tie_tolerance_m: float = TIE_TOLERANCE_M) -> Scene:
         """The faces of the elements where element_mask is True (all when None); ties go by
         `priority`, by default the element index: the model's source files in the order given, then
-        GlobalId, so the first file wins."""
+        GlobalId, so the first file wins. Copies of one element in two files are found from the
+        model's element boxes (depth_ties.copy_groups)."""
         if priority is None:
             priority = np.arange(model.num_elements, dtype=np.int32)
         keep = (np.ones(len(model.faces), bool) if element_mask is None
                 else np.asarray(element_mask, bool)[model.face_element])
+        files = {name: i for i, name in enumerate(model.source_files)}
+        source = np.array([files.get(name, -1) for name in model.column("source_file")], np.int64)
+        boxes = element_boxes(model.vertices_m, model.faces, model.face_element, model.num_elements)
         return cls(np.ascontiguousarray(model.vertices_m, np.float32),
                    np.ascontiguousarray(model.faces[keep], np.int32),
                    np.ascontiguousarray(model.face_element[keep], np.int32),
                    None if priority is None else np.ascontiguousarray(priority, np.int32),
-                   float(tie_tolerance_m))
+                   float(tie_tolerance_m), copy_groups(boxes, source, float(tie_tolerance_m)))
 
     def priorities(self) -> npt.NDArray[np.int32]:
         """Tie rank of every element index that occurs (all 0 by default)."""
@@ -74,6 +83,20 @@ class Scene:
         if len(self.priority) < n:
             raise ValueError(f"scene priority has {len(self.priority)} entries for {n} elements")
         return self.priority
+
+    def groups(self) -> npt.NDArray[np.int32]:
+        """Copy group of every element index that occurs (each its own by default)."""
+        n = int(self.face_element.max()) + 1 if len(self.face_element) else 0
+        if self.copy_group is None:
+            return np.arange(n, dtype=np.int32)
+        if len(self.copy_group) < n:
+            raise ValueError(f"scene copy_group has {len(self.copy_group)} entries for {n} elements")
+        return np.ascontiguousarray(self.copy_group, np.int32)
+
+    @functools.cached_property
+    def coordinate_noise_m(self) -> float:
+        """How far apart coincident surfaces may lie, metres (depth_ties.coordinate_noise_m)."""
+        return coordinate_noise_m(self.vertices_m)
 
     def element_ranges(self) -> dict[int, tuple[int, int]]:
         """element index -> (first face, end face) of its contiguous run of faces."""

@@ -8,14 +8,16 @@ from collections.abc import Callable, Hashable
 from typing import Any
 
 CAMERAS_KEPT = 4
-"""Entries each cache keeps (a 20 MP distorted camera's ray tables take about 350 MB)."""
+"""Entries each cache keeps (a 20 MP distorted camera's ray tables take about 450 MB)."""
 
 
 class CameraCache:
     """key -> value built once by `build` and kept while among the CAMERAS_KEPT most recently used."""
 
-    def __init__(self, size: int = CAMERAS_KEPT):
+    def __init__(self, size: int = CAMERAS_KEPT, evicted: Callable[[Any], None] | None = None):
+        """evicted: called with each value the cache drops (to reuse its memory), not on clear()."""
         self.size = size
+        self.evicted = evicted
         self._entries: OrderedDict = OrderedDict()
         self._lock = threading.RLock()
 
@@ -26,7 +28,9 @@ class CameraCache:
                 return self._entries[key]
             value = self._entries[key] = build()
             while len(self._entries) > self.size:
-                self._entries.popitem(last=False)
+                _, dropped = self._entries.popitem(last=False)
+                if self.evicted is not None:
+                    self.evicted(dropped)
             return value
 
     def clear(self) -> None:

@@ -1,7 +1,7 @@
 """The default backend: an exact ray-cone z-buffer in numba, for every lens model.
 
-Each pixel centre's true ray d = (x, y, 1) comes from the camera model (`pixel_grid_rays`, computed once
-per camera); a pixel is inside a triangle (v0, v1, v2, camera frame) when d lies in the cone the
+Each pixel centre's true ray d = (x, y, 1) comes from the camera model (ray_tables: computed once per
+camera); a pixel is inside a triangle (v0, v1, v2, camera frame) when d lies in the cone the
 triangle spans from the camera centre, i.e. the three signed volumes d . (v1 x v2), d . (v2 x v0),
 d . (v0 x v1) share the sign of det = v0 . (v1 x v2); its depth is z = det / sum of the three.
 That is the first surface along the pixel's own ray, so lens distortion is exact, and triangles that
@@ -9,7 +9,7 @@ cross the camera plane need no clipping (only their bounding box is clipped, at 
 
 Which pixels a triangle can touch is found through a pyramid of tiles (8 x 8 pixels) that stores the
 bounding box of its pixel rays in the normalised image plane; the pyramid is built once per camera and
-kept by the renderer (CameraTables). Rows of tiles are split into bands rendered in parallel, each band
+kept by the renderer (ray_tables.CameraTables). Rows of tiles are split into bands rendered in parallel, each band
 writing only its own rows.
 
 The kernels take their inputs as a few records (NamedTuples, each one argument): Canvas (the pixel grid
@@ -28,7 +28,7 @@ import numba
 import numpy as np
 import numpy.typing as npt
 
-from bimlabel_core.cameras.camera_models import Camera, cam_from_img, pixel_grid_rays
+from bimlabel_core.cameras.camera_models import Camera
 from bimlabel_core.render.base import (
     DEFAULT_AMODAL_MARGIN,
     NEAR_M,
@@ -38,80 +38,25 @@ from bimlabel_core.render.base import (
     check_renderable,
     pose_matrix,
 )
-from bimlabel_core.render.camera_cache import CameraCache
+from bimlabel_core.render.depth_ties import WINDOW_CAP
+from bimlabel_core.render.ray_tables import PINHOLE_RAYS, TABULATED_RAYS, TILE, CameraTables, _ray, _Rays
 from bimlabel_core.runtime.kernel_threads import two_way_kernel
 from bimlabel_core.runtime.scratch_buffers import ScratchBuffers
 
-TILE = 8
-"""Tile side, pixels: a tile's pixels are the 64 bits of one mask (full silhouettes)."""
 BOX_MARGIN_M = 0.01
 """A camera this close to a solid's bounding box draws all of its faces (it may be inside)."""
 WELD_M = 1e-5
 """Vertices this close are one vertex when deciding whether an element's mesh is a closed solid."""
-PINHOLE_RAYS = 0
-"""Canvas.kind of an undistorted camera: a pixel's ray is an affine function of its centre (fx, fy, cx, cy)."""
-TABULATED_RAYS = 1
-"""Canvas.kind of a distorted camera: the rays of the image's pixels are a table (_Rays.grid); outside the
-image they are interpolated between the exact rays at the tile corners (_Rays.corners)."""
 
-
-class Canvas(NamedTuple):
-    """The pixel grid a kernel draws on and how its rays are found: the image widened by (mx, my) pixels
-    on each side, canvas pixel (r, c) being image pixel (r - my, c - mx)."""
-
-    kind: int
-    """PINHOLE_RAYS or TABULATED_RAYS."""
-    fx: float
-    """Focal length [px] of an undistorted camera, horizontal (0 for a distorted camera)."""
-    fy: float
-    """Focal length [px] of an undistorted camera, vertical (0 for a distorted camera)."""
-    cx: float
-    """Principal point [px] of an undistorted camera, horizontal (0 for a distorted camera)."""
-    cy: float
-    """Principal point [px] of an undistorted camera, vertical (0 for a distorted camera)."""
-    mx: int
-    """Canvas margin left and right of the image, pixels."""
-    my: int
-    """Canvas margin above and below the image, pixels."""
-    height: int
-    """Image height, pixels."""
-    width: int
-    """Image width, pixels."""
-    canvas_h: int
-    """height + 2 my."""
-    canvas_w: int
-    """width + 2 mx."""
-
-
-class TileTable(NamedTuple):
-    """The ray boxes of a canvas's tiles, by which the kernels skip the tiles and rows a face misses."""
-
-    nodes: npt.NDArray[np.float64]
-    """(n, 4) float64 ray boxes (xmin, xmax, ymin, ymax) of a pyramid of tiles, finest level first:
-    tile (ti, tj) is node ti * tiles_w + tj (_pyramid)."""
-    level_info: npt.NDArray[np.int64]
-    """(levels, 4) int64 per pyramid level: first node, rows, columns, tile rows per node."""
-    rows: npt.NDArray[np.float32]
-    """(tiles_h * TILE, tiles_w, 4) float32 ray box of each tile's row of pixels, widened by a float32
-    step (for the main pass of a distorted camera; (1, 1, 4) otherwise)."""
-    valid: npt.NDArray[np.uint64]
-    """(tiles_h, tiles_w) uint64 mask of each tile's pixels that have a ray (bit (r % TILE) * TILE + c % TILE)."""
-    deviation: npt.NDArray[np.float32]
-    """(height, tj_end - tj_first, 2) float32 per image row and tile column over the image: how far the
-    row's true rays stray from the line between its end rays (_row_deviation; with a margin and
-    distortion only, (1, 1, 2) zeros otherwise)."""
-    tj_first: int
-    """First canvas tile column lying wholly over the image."""
-    tj_end: int
-    """End (exclusive) of the canvas tile columns lying wholly over the image."""
+__all__ = ["CameraTables", "NumbaRenderer", "closed_solids", "cone_depth"]
 
 
 class PhotoFaces(NamedTuple):
     """One photo's faces as the kernels read them: in its camera frame, placed on a canvas's tiles."""
 
     tri: npt.NDArray[np.float64]
-    """(m, 11) float64 per face: edge-cone normals c0, c1, c2, det and the nearest z in front
-    (_setup_triangles)."""
+    """(m, 12) float64 per face: edge-cone normals c0, c1, c2, det, the nearest z in front and the
+    inverse distance of its plane from the camera centre (_setup_triangles)."""
     bbox: npt.NDArray[np.float64]
     """(m, 4) float64 normalised-plane box (xmin, xmax, ymin, ymax) of the part in front of z = near."""
     tile_ranges: npt.NDArray[np.int64]
@@ -120,90 +65,25 @@ class PhotoFaces(NamedTuple):
 
 
 class DepthRule(NamedTuple):
-    """Which surface a pixel shows (base.TIE_TOLERANCE_M): the nearest at or beyond `near`; within tie_m
-    of it, the element of best (lowest) priority, then the nearer."""
+    """Which surface a pixel shows (depth_ties): the nearest at or beyond `near`; a tie, won by the
+    element of best (lowest) priority, then the nearer, only between copies within tie_m of each other
+    or coincident surfaces (within noise_m), distances taken along the ray of the nearer surface
+    (times z / h, at most WINDOW_CAP tie_m)."""
 
     face_element: npt.NDArray[np.int32]
     """(m,) int32 element of every face."""
     priority: npt.NDArray[np.int32]
     """(n_elements + 1,) int32 tie rank per element, lower wins; the last slot is read for index -1
     (an empty pixel, whose depth inf is never within tie_m)."""
+    group: npt.NDArray[np.int32]
+    """(n_elements + 1,) int32 copy group per element (depth_ties.copy_groups); the last slot, -2, is
+    read for index -1."""
     tie_m: float
-    """Tie tolerance, metres of camera z."""
+    """Tie tolerance between copies, metres of camera z."""
+    noise_m: float
+    """Coordinate noise, metres (depth_ties.coordinate_noise_m)."""
     near: float
     """Nearest camera z drawn, metres."""
-
-
-class _Rays:
-    """The ray tables of one camera on a canvas: its image widened by margin_px (mx, my) on each side.
-
-    canvas: the Canvas; grid: (height, width, 2) float32 rays of the image pixels of a distorted camera,
-    NaN where a pixel has none ((1, 1, 2) zeros for an undistorted one); corners: (tiles_h + 1,
-    tiles_w + 1, 2) float64 exact rays at the canvas tile corners, for the pixels outside the image of a
-    distorted camera ((1, 1, 2) zeros without a margin or distortion); tiles: the TileTable.
-    """
-
-    def __init__(self, camera: Camera, margin_px: tuple[int, int], image_grid: np.ndarray | None):
-        mx, my = (int(m) for m in margin_px)
-        canvas_w, canvas_h = camera.width + 2 * mx, camera.height + 2 * my
-        self.tiles_h, tiles_w = -(-canvas_h // TILE), -(-canvas_w // TILE)
-        corners = np.zeros((1, 1, 2), np.float64)
-        if camera.is_pinhole:
-            kind, affine, self.grid = PINHOLE_RAYS, _pinhole(camera), np.zeros((1, 1, 2), np.float32)
-        else:
-            kind, affine, self.grid = TABULATED_RAYS, (0.0, 0.0, 0.0, 0.0), image_grid
-            if mx or my:
-                # Outside the image, rays are interpolated bilinearly between the exact rays of every
-                # 8th pixel (used only for full-silhouette counts; error far below a pixel).
-                rows = np.arange(self.tiles_h + 1) * TILE - my + 0.5
-                cols = np.arange(tiles_w + 1) * TILE - mx + 0.5
-                uu, vv = np.meshgrid(cols, rows)
-                pts = np.stack([uu.ravel(), vv.ravel()], axis=1)
-                corners = cam_from_img(camera, pts).reshape(len(rows), len(cols), 2)
-        self.corners = corners
-        self.canvas = Canvas(kind, *affine, mx, my, camera.height, camera.width, canvas_h, canvas_w)
-        # row boxes only where they are used: the main pass of a distorted camera (not the canvas)
-        bounds, rows, valid = _tile_bounds(self.canvas, self.grid, corners, kind == TABULATED_RAYS and not (mx or my))
-        nodes, level_info = _pyramid(bounds)
-        # canvas tile columns lying wholly over the image, and how far each of their rows' true rays
-        # stray from the straight line between the row's end rays (silhouettes fill rows by intervals)
-        tj_first = -(-mx // TILE)
-        tj_end = max(tj_first, (mx + camera.width) // TILE)
-        if kind == TABULATED_RAYS and (mx or my):
-            deviation = _row_deviation(self.grid, mx, tj_first, tj_end)
-        else:
-            deviation = np.zeros((1, 1, 2), np.float32)
-        self.tiles = TileTable(nodes, level_info, rows, valid, deviation, tj_first, tj_end)
-
-
-class CameraTables:
-    """The ray tables the numba backend keeps per camera, each built once and kept while among the
-    CameraCache's most recently used: a distorted camera's image rays (pixel_grid_rays), and per canvas
-    (the image, or the image with a full-silhouette margin) its _Rays. About 350 MB for a 20 MP
-    distorted camera. They depend on the camera alone, so renderers of several scenes may share one."""
-
-    def __init__(self) -> None:
-        self._image_rays = CameraCache()
-        self._canvases = CameraCache()
-
-    def canvas(self, camera: Camera, margin_px: tuple[int, int]) -> _Rays:
-        """The tables of camera's image widened by margin_px (mx, my) pixels on each side."""
-        return self._canvases.get((camera, margin_px), lambda: _Rays(camera, margin_px, self._image_grid(camera)))
-
-    def _image_grid(self, camera: Camera) -> np.ndarray | None:
-        """(height, width, 2) float32 rays of a distorted camera's pixels; None for an undistorted one."""
-        if camera.is_pinhole:
-            return None
-        return self._image_rays.get(camera, lambda: pixel_grid_rays(camera, (0, 0), np.float32))
-
-    def clear(self) -> None:
-        """Drop every camera's tables (the next photo of a camera builds them again)."""
-        self._image_rays.clear()
-        self._canvases.clear()
-
-    def __len__(self) -> int:
-        """Canvases whose tables are kept."""
-        return len(self._canvases)
 
 
 class NumbaRenderer:
@@ -222,7 +102,9 @@ class NumbaRenderer:
         self.ranges = scene.element_ranges()
         # one slot more, read for index -1 (empty pixel: priority never compared since depth is inf)
         priority = np.append(scene.priorities(), np.int32(0)).astype(np.int32)
-        self.depth_rule = DepthRule(self.face_element, priority, float(scene.tie_tolerance_m), NEAR_M)
+        group = np.append(scene.groups(), np.int32(-2)).astype(np.int32)
+        self.depth_rule = DepthRule(self.face_element, priority, group, float(scene.tie_tolerance_m),
+                                    float(scene.coordinate_noise_m), NEAR_M)
         self.face_cull, self.element_box = closed_solids(self.vertices, self.faces, self.face_element)
         # many more bands than threads: the work of a view is far from even over its rows (one near
         # element can hold most of it), and numba hands out loop iterations in equal static chunks
@@ -337,120 +219,14 @@ def _drop_back_faces(v, faces, cull, bbox):
             bbox[f, 0], bbox[f, 1], bbox[f, 2], bbox[f, 3] = np.inf, -np.inf, np.inf, -np.inf
 
 
-@numba.njit(cache=True, inline="always")
-def _ray(canvas, grid, corners, r, c):
-    """Normalised-plane ray (x/z, y/z) of canvas pixel (r, c) (grid, corners: see _Rays); NaN where
-    undefined."""
-    if canvas.kind == PINHOLE_RAYS:
-        return (c - canvas.mx + 0.5 - canvas.cx) / canvas.fx, (r - canvas.my + 0.5 - canvas.cy) / canvas.fy
-    ir, ic = r - canvas.my, c - canvas.mx
-    if 0 <= ir < canvas.height and 0 <= ic < canvas.width:
-        return np.float64(grid[ir, ic, 0]), np.float64(grid[ir, ic, 1])
-    i, j = r // TILE, c // TILE
-    a, b = (r - i * TILE) / TILE, (c - j * TILE) / TILE
-    x = ((1 - a) * ((1 - b) * corners[i, j, 0] + b * corners[i, j + 1, 0])
-         + a * ((1 - b) * corners[i + 1, j, 0] + b * corners[i + 1, j + 1, 0]))
-    y = ((1 - a) * ((1 - b) * corners[i, j, 1] + b * corners[i, j + 1, 1])
-         + a * ((1 - b) * corners[i + 1, j, 1] + b * corners[i + 1, j + 1, 1]))
-    return x, y
-
-
-@numba.njit(cache=True, parallel=True)
-def _tile_bounds(canvas, grid, corners, with_rows):
-    """Ray boxes (xmin, xmax, ymin, ymax) of every tile of the canvas, and of every tile's
-    row of pixels (rows, only with_rows), so a face can skip the rows of a tile its box or edges miss
-    (float32: only compared, never interpolated; widened by one float32 step so the boxes stay
-    conservative); and per tile the 64-bit mask of its pixels that have a ray (valid), for tiles a face
-    covers whole."""
-    canvas_h, canvas_w = canvas.canvas_h, canvas.canvas_w
-    tiles_h, tiles_w = -(-canvas_h // TILE), -(-canvas_w // TILE)
-    bounds = np.empty((tiles_h, tiles_w, 4))
-    valid = np.zeros((tiles_h, tiles_w), np.uint64)
-    rows = np.empty((tiles_h * TILE if with_rows else 1, tiles_w if with_rows else 1, 4), np.float32)
-    for ti in numba.prange(tiles_h):
-        for tj in range(tiles_w):
-            x0, x1, y0, y1 = np.inf, -np.inf, np.inf, -np.inf
-            for r in range(ti * TILE, (ti + 1) * TILE):
-                rx0, rx1, ry0, ry1 = np.inf, -np.inf, np.inf, -np.inf
-                if r < canvas_h:
-                    for c in range(tj * TILE, min((tj + 1) * TILE, canvas_w)):
-                        x, y = _ray(canvas, grid, corners, r, c)
-                        if np.isfinite(x) and np.isfinite(y):
-                            rx0, rx1, ry0, ry1 = min(rx0, x), max(rx1, x), min(ry0, y), max(ry1, y)
-                            bit = (r - ti * TILE) * TILE + c - tj * TILE
-                            valid[ti, tj] |= np.uint64(1) << np.uint64(bit)
-                x0, x1, y0, y1 = min(x0, rx0), max(x1, rx1), min(y0, ry0), max(y1, ry1)
-                if not with_rows:
-                    continue
-                rows[r, tj, 0] = np.nextafter(np.float32(rx0), np.float32(-np.inf))
-                rows[r, tj, 1] = np.nextafter(np.float32(rx1), np.float32(np.inf))
-                rows[r, tj, 2] = np.nextafter(np.float32(ry0), np.float32(-np.inf))
-                rows[r, tj, 3] = np.nextafter(np.float32(ry1), np.float32(np.inf))
-            bounds[ti, tj, 0], bounds[ti, tj, 1], bounds[ti, tj, 2], bounds[ti, tj, 3] = x0, x1, y0, y1
-    return bounds, rows, valid
-
-
-@numba.njit(cache=True, parallel=True)
-def _row_deviation(grid, mx, tj_first, tj_end):
-    """Per image row and canvas tile column over the image: the largest |x - line| and |y - line| of
-    the tile row's rays, line being the straight interpolation between its first and last ray
-    (float32, rounded up)."""
-    height = grid.shape[0]
-    out = np.zeros((height, max(0, tj_end - tj_first), 2), np.float32)
-    for r in numba.prange(height):
-        for k in range(tj_end - tj_first):
-            c0 = (tj_first + k) * TILE - mx
-            x0, y0 = np.float64(grid[r, c0, 0]), np.float64(grid[r, c0, 1])
-            dx = (np.float64(grid[r, c0 + TILE - 1, 0]) - x0) / (TILE - 1)
-            dy = (np.float64(grid[r, c0 + TILE - 1, 1]) - y0) / (TILE - 1)
-            ex, ey = 0.0, 0.0
-            for u in range(TILE):
-                ex = max(ex, abs(np.float64(grid[r, c0 + u, 0]) - (x0 + dx * u)))
-                ey = max(ey, abs(np.float64(grid[r, c0 + u, 1]) - (y0 + dy * u)))
-            if not (np.isfinite(ex) and np.isfinite(ey)):
-                ex, ey = np.inf, np.inf
-            out[r, k, 0] = np.nextafter(np.float32(ex), np.float32(np.inf))
-            out[r, k, 1] = np.nextafter(np.float32(ey), np.float32(np.inf))
-    return out
-
-
-def _pinhole(camera: Camera) -> tuple[float, float, float, float]:
-    """(fx, fy, cx, cy) of a camera without distortion."""
-    k = camera.calibration_matrix()
-    return float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])
-
-
-def _pyramid(bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Levels of (xmin, xmax, ymin, ymax) boxes, finest first, flattened; level_info rows are
-    (offset, rows, cols, tile rows per node)."""
-    levels, info, offset, span = [], [], 0, 1
-    level = bounds
-    while True:
-        rows, cols = level.shape[:2]
-        levels.append(level.reshape(-1, 4))
-        info.append((offset, rows, cols, span))
-        offset += rows * cols
-        if rows == 1 and cols == 1:
-            break
-        pr, pc = rows + rows % 2, cols + cols % 2
-        padded = np.empty((pr, pc, 4))
-        padded[..., 0::2], padded[..., 1::2] = np.inf, -np.inf
-        padded[:rows, :cols] = level
-        blocks = padded.reshape(pr // 2, 2, pc // 2, 2, 4)
-        level = np.empty((pr // 2, pc // 2, 4))
-        level[..., 0::2] = blocks[..., 0::2].min(axis=(1, 3))
-        level[..., 1::2] = blocks[..., 1::2].max(axis=(1, 3))
-        span *= 2
-    return np.concatenate(levels), np.array(info, np.int64)
-
-
 @two_way_kernel(cache=True)
 def _setup_triangles(v, faces, near):
-    """Per face: oriented edge-cone normals c0, c1, c2, det and the nearest z in front of the camera
-    (11 floats), and the normalised-plane bounding box of the part in front of z = near
+    """Per face: oriented edge-cone normals c0, c1, c2, det, the nearest z in front of the camera and
+    1 / h, h the distance of its plane from the camera centre (depth_ties.face_inverse_distance)
+    (12 floats), and the normalised-plane bounding box of the part in front of z = near
     (xmin = inf when nothing is)."""
     m = faces.shape[0]
-    tri = np.zeros((m, 11))
+    tri = np.zeros((m, 12))
     bbox = np.empty((m, 4))
     for f in numba.prange(m):
         bbox[f, 0], bbox[f, 1], bbox[f, 2], bbox[f, 3] = np.inf, -np.inf, np.inf, -np.inf
@@ -472,6 +248,8 @@ def _setup_triangles(v, faces, near):
         tri[f, 6], tri[f, 7], tri[f, 8] = sign * c2x, sign * c2y, sign * c2z
         tri[f, 9] = sign * det
         tri[f, 10] = max(near, min(az, min(bz, cz)))
+        nx, ny, nz = c0x + c1x + c2x, c0y + c1y + c2y, c0z + c1z + c2z  # (b - a) x (c - a); det = a . n
+        tri[f, 11] = np.sqrt(nx * nx + ny * ny + nz * nz) / abs(det)
         x0, x1, y0, y1 = np.inf, -np.inf, np.inf, -np.inf
         for k in range(3):  # clip the polygon a-b-c against z >= near, one edge at a time
             p, q = faces[f, k], faces[f, (k + 1) % 3]
@@ -642,73 +420,106 @@ def _pixel_window(face_box, canvas):
 @two_way_kernel(cache=True)
 def _render_kernel(faces, order, rule, canvas, grid, tiles, index, depth, bands):
     """Draw the PhotoFaces in `order` (nearest first) into index (height, width) int32 and, unless it
-    is empty ((0, 0): not wanted), depth (same shape) float32 under the DepthRule: a surface wins a
-    pixel when it is nearer by more than tie_m, or within tie_m and of better (lower) element priority,
-    or of equal priority and nearer. canvas, grid and tiles are the image's (_Rays).
+    is empty ((0, 0): not wanted), depth (same shape) float32 under the DepthRule, exactly as the
+    reference backend: at a pixel whose nearest surface is face f0 of element e0 at depth z0, the
+    candidates are the elements hit within z0 + window (tie_m between copies of e0, else the coordinate
+    noise, times z0 / h of f0's plane: depth_ties), and the candidate of best priority wins, then the
+    nearest. canvas, grid and tiles are the image's (_Rays).
 
-    A tile whose farthest drawn depth is nearer than a face's nearest point (less the tie tolerance) is
-    skipped for that face (hierarchical z), which the exact per-pixel test would reject anyway. Every
-    band starts its rows of index at -1 and keeps its depths in a buffer of its own rows, copied to
-    depth only when depth is wanted: no full-frame depth buffer is needed."""
+    Two passes per band. The first is a plain z-buffer (nearest surface and its face per pixel) that
+    marks the tiles where a surface of another element came within `reach` (the widest window) of a
+    pixel's nearest so far: whichever of two such surfaces comes second sees the other, or a nearer one,
+    as the nearest so far, so every tile with a tie candidate is marked. The second pass draws the faces
+    again into the marked tiles only and picks each pixel's winner among its candidates. A tile whose
+    farthest nearest depth is nearer than a face's nearest point less `reach` is skipped for that face
+    (hierarchical z). Every band starts its rows of index at -1 and keeps its depths in a buffer of its
+    own rows, copied to depth only when depth is wanted: no full-frame depth buffer is needed."""
     height, width = index.shape
     tiles_h, tiles_w = -(-height // TILE), -(-width // TILE)
     keep_depth = depth.shape[0] > 0
     tri, bbox, tile_ranges = faces
-    face_element, priority, tie_m, near = rule
+    face_element, priority, group, tie_m, noise_m, near = rule
     nodes, row_boxes = tiles.nodes, tiles.rows
     pinhole = canvas.kind == PINHOLE_RAYS
+    cap = WINDOW_CAP * max(tie_m, noise_m)  # depth_ties.window_cap_m
+    reach = cap  # the widest tie window
     for band in numba.prange(bands):
         tr0, tr1 = band * tiles_h // bands, (band + 1) * tiles_h // bands
         rb0, rb1 = min(tr0 * TILE, height), min(tr1 * TILE, height)
         index[rb0:rb1, :] = -1
         band_depth = np.full((rb1 - rb0, width), np.inf, np.float32)
+        band_face = np.full((rb1 - rb0, width), -1, np.int32)
         tile_far = np.full(((tr1 - tr0), tiles_w), np.inf)
-        for o in range(order.shape[0]):
-            f = order[o]
-            r0, r1 = max(tile_ranges[f, 0], tr0), min(tile_ranges[f, 1], tr1)
-            if r0 >= r1:
-                continue
-            t = tri[f]
-            element = face_element[f]
-            z_min = t[10]
-            face_box = _box(bbox, f)
-            edges = _pixel_edges(t, canvas)  # meaningful for an undistorted camera only
-            if pinhole:
-                col0, col1, row0, row1 = _pixel_window(face_box, canvas)
-            else:
-                col0, col1, row0, row1 = 0, width, 0, height
-            for ti in range(r0, r1):
-                for tj in range(tile_ranges[f, 2], tile_ranges[f, 3]):
-                    if z_min > tile_far[ti - tr0, tj] + tie_m:
-                        continue
-                    if not _tile_may_hit(nodes, ti * tiles_w + tj, t, face_box):
-                        continue
-                    wrote = False
-                    for r in range(max(ti * TILE, row0), min((ti + 1) * TILE, height, row1)):
-                        if not pinhole and not _row_may_hit(row_boxes, r, tj, t, face_box):
+        marked = np.zeros(((tr1 - tr0), tiles_w), np.bool_)
+        winner_depth = np.empty((0, 0), np.float32)
+        for second in (False, True):
+            if second:
+                if not marked.any():
+                    break
+                winner_depth = band_depth.copy()
+            for o in range(order.shape[0]):
+                f = order[o]
+                r0, r1 = max(tile_ranges[f, 0], tr0), min(tile_ranges[f, 1], tr1)
+                if r0 >= r1:
+                    continue
+                t = tri[f]
+                element = face_element[f]
+                z_min = t[10]
+                face_box = _box(bbox, f)
+                edges = _pixel_edges(t, canvas)  # meaningful for an undistorted camera only
+                if pinhole:
+                    col0, col1, row0, row1 = _pixel_window(face_box, canvas)
+                else:
+                    col0, col1, row0, row1 = 0, width, 0, height
+                for ti in range(r0, r1):
+                    for tj in range(tile_ranges[f, 2], tile_ranges[f, 3]):
+                        if second and not marked[ti - tr0, tj]:
                             continue
-                        for c in range(max(tj * TILE, col0), min((tj + 1) * TILE, width, col1)):
-                            if pinhole:
-                                inside, s = _cone_test(edges, c, r)
-                            else:
-                                inside, s = _cone_test(t, np.float64(grid[r, c, 0]), np.float64(grid[r, c, 1]))
-                            if inside:
+                        if z_min > tile_far[ti - tr0, tj] + reach:
+                            continue
+                        if not _tile_may_hit(nodes, ti * tiles_w + tj, t, face_box):
+                            continue
+                        wrote = False
+                        for r in range(max(ti * TILE, row0), min((ti + 1) * TILE, height, row1)):
+                            if not pinhole and not _row_may_hit(row_boxes, r, tj, t, face_box):
+                                continue
+                            for c in range(max(tj * TILE, col0), min((tj + 1) * TILE, width, col1)):
+                                if pinhole:
+                                    inside, s = _cone_test(edges, c, r)
+                                else:
+                                    inside, s = _cone_test(t, np.float64(grid[r, c, 0]), np.float64(grid[r, c, 1]))
+                                if not inside:
+                                    continue
                                 z = t[9] / s
-                                d = band_depth[r - rb0, c]
-                                if z >= near and (z < d - tie_m or (z <= d + tie_m and (
-                                        priority[element] < priority[index[r, c]] or (
-                                            priority[element] == priority[index[r, c]] and z < d)))):
+                                if z < near:
+                                    continue
+                                d = np.float64(band_depth[r - rb0, c])
+                                shown = index[r, c]
+                                if second:  # a candidate against the pixel's nearest surface, better than the winner
+                                    nearest = band_face[r - rb0, c]
+                                    distance = tie_m if group[element] == group[face_element[nearest]] else noise_m
+                                    if z <= d + min(cap, distance * d * tri[nearest, 11]) and (
+                                            priority[element] < priority[shown] or (
+                                                priority[element] == priority[shown]
+                                                and z < winner_depth[r - rb0, c])):
+                                        index[r, c] = element
+                                        winner_depth[r - rb0, c] = z
+                                    continue
+                                if shown >= 0 and shown != element and abs(z - d) <= reach:
+                                    marked[ti - tr0, tj] = True
+                                if z < d:
                                     band_depth[r - rb0, c] = z
+                                    band_face[r - rb0, c] = f
                                     index[r, c] = element
                                     wrote = True
-                    if wrote:
-                        far = 0.0
-                        for r in range(ti * TILE, min((ti + 1) * TILE, height)):
-                            for c in range(tj * TILE, min((tj + 1) * TILE, width)):
-                                far = max(far, np.float64(band_depth[r - rb0, c]))
-                        tile_far[ti - tr0, tj] = far
+                        if wrote:
+                            far = 0.0
+                            for r in range(ti * TILE, min((ti + 1) * TILE, height)):
+                                for c in range(tj * TILE, min((tj + 1) * TILE, width)):
+                                    far = max(far, np.float64(band_depth[r - rb0, c]))
+                            tile_far[ti - tr0, tj] = far
         if keep_depth:
-            depth[rb0:rb1, :] = band_depth
+            depth[rb0:rb1, :] = winner_depth if winner_depth.shape[0] == rb1 - rb0 else band_depth
 
 
 @numba.njit(cache=True, inline="always")
@@ -844,6 +655,7 @@ def _silhouette_kernel(faces, spans, canvas, grid, corners, tiles, near, bands):
     tj_first, tj_end = tiles.tj_first, tiles.tj_end
     tiles_h, tiles_w = -(-canvas.canvas_h // TILE), -(-canvas.canvas_w // TILE)
     tabulated = canvas.kind == TABULATED_RAYS
+    bounded_rows = tabulated and deviation.shape[0] == canvas.height  # the image canvas has no bounds
     n_el = spans.shape[0]
     counts = np.zeros((bands, n_el), np.int64)
     for band in numba.prange(bands):
@@ -871,7 +683,7 @@ def _silhouette_kernel(faces, spans, canvas, grid, corners, tiles, near, bands):
                         mask = np.uint64(0)
                         if in_front and _box_inside(nodes, ti * tiles_w + tj, t):
                             mask = valid[ti, tj]  # every ray of the tile is inside the face's cone
-                        elif in_front and tabulated and _tile_over_image(canvas, tj_first, tj_end, ti, tj):
+                        elif in_front and bounded_rows and _tile_over_image(canvas, tj_first, tj_end, ti, tj):
                             # the image's true rays, row by row
                             for r in range(ti * TILE, (ti + 1) * TILE):
                                 row = _grid_row_bits(t, grid, deviation, r - canvas.my, tj * TILE - canvas.mx,

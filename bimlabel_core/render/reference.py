@@ -2,10 +2,13 @@
 
 Slow and simple on purpose: the tests take it as the truth for the fast backends. Rays leave the camera
 centre in the world frame with direction R^T (x, y, 1), so Embree's hit distance is the z-depth.
-Depth ties follow the rule of base.TIE_TOLERANCE_M exactly: among the surfaces within the tolerance of
-the nearest, the best (lowest) priority wins, then the nearest of that priority. The candidates are found
-by descending a binary tree of Embree scenes over the priority ranks (built lazily, once per scene):
-a pixel goes to the better half whenever that half has a hit within the tolerance.
+Depth ties follow the rule of depth_ties exactly: among the elements hit within the coincidence window
+of the nearest hit (the coordinate noise along the ray) or, for copies of the nearest hit's element,
+within the tie window (the tie tolerance along the ray), the best (lowest) priority wins, then the
+nearest of that priority. The
+coincident candidates are found by descending a binary tree of Embree scenes over the priority ranks
+(built lazily, once per scene): a pixel goes to the better half whenever that half has a hit within
+the window; each copy is cast on its own.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from bimlabel_core.render.base import (
     pose_matrix,
     visible_counts,
 )
+from bimlabel_core.render.depth_ties import window_along_ray_m, window_cap_m
 
 _DEVICE = None
 
@@ -90,6 +94,18 @@ class ReferenceRenderer:
         self._rank_start = np.searchsorted(self._face_rank[self._order], np.arange(len(self._ranks) + 1))
         self._nodes: dict[tuple[int, int], object] = {}
         self._element_scenes: dict[int, object] = {}
+        a, b, c = (self.vertices[scene.faces[:, k]] for k in range(3))
+        normal = np.cross(b - a, c - a)
+        self._normal = normal / np.maximum(np.linalg.norm(normal, axis=1), 1e-300)[:, None]
+        self._plane = np.einsum("ij,ij->i", self._normal, a)  # unit normal . x of every point of the face
+        self._priority = scene.priorities()
+        groups = scene.groups()
+        self._copies: dict[int, list[int]] = {}
+        drawn = np.zeros(len(groups), bool)
+        drawn[list(self.ranges)] = True
+        for element in np.flatnonzero(drawn & (np.bincount(groups[drawn], minlength=len(groups))[groups] > 1)):
+            self._copies.setdefault(int(groups[element]), []).append(int(element))
+        self._group = groups
 
     def _node(self, lo: int, hi: int):
         """Embree scene of the faces whose priority rank index is in [lo, hi)."""
@@ -114,9 +130,18 @@ class ReferenceRenderer:
         depth = np.full(len(directions), np.inf)
         n_ranks = len(self._ranks)
         if n_ranks:
-            prim, nearest = _cast(self._node(0, n_ranks)[1], centre, directions)
-            limit = nearest + self.scene.tie_tolerance_m
-            pending = [(0, n_ranks, np.flatnonzero(prim >= 0))]
+            all_faces, embree = self._node(0, n_ranks)
+            prim, nearest = _cast(embree, centre, directions)
+            hit = np.flatnonzero(prim >= 0)
+            nearest_face = all_faces[prim[hit]]
+            with np.errstate(divide="ignore"):
+                inverse_distance = 1.0 / np.abs(self._normal[nearest_face] @ centre - self._plane[nearest_face])
+            tie_m, noise_m = self.scene.tie_tolerance_m, self.scene.coordinate_noise_m
+            cap = window_cap_m(tie_m, noise_m)
+            limit = nearest.copy()
+            limit[hit] += window_along_ray_m(nearest[hit], inverse_distance, noise_m, cap)
+            copy_limit = nearest[hit] + window_along_ray_m(nearest[hit], inverse_distance, tie_m, cap)
+            pending = [(0, n_ranks, hit)]
             while pending:
                 lo, hi, pixels = pending.pop()
                 if len(pixels) == 0:
@@ -131,8 +156,33 @@ class ReferenceRenderer:
                 mid = (lo + hi) // 2
                 pending.append((lo, mid, pixels[inside]))
                 pending.append((mid, hi, pixels[~inside]))
+            self._copies_win(centre, directions, hit, self.scene.face_element[nearest_face], copy_limit, index, depth)
         index = index.astype(np.int32).reshape(shape)
         return Rendering(index, depth.reshape(shape).astype(np.float32), visible_counts(index))
+
+    def _copies_win(self, centre, directions, pixels, nearest_element, copy_limit, index, depth) -> None:
+        """In place: a pixel whose nearest hit is an element with copies goes to the copy of best
+        priority (then the nearest) hit at or before copy_limit (the nearest hit's depth plus the tie
+        tolerance along the ray), when it beats the winner so far."""
+        for group, members in self._copies.items():
+            at = np.flatnonzero(self._group[nearest_element] == group)
+            for member in members:
+                if len(at) == 0:
+                    break
+                p, d = _cast(self._element_scene(member), centre, directions[pixels[at]])
+                shown = index[pixels[at]]
+                better = (self._priority[member] < self._priority[shown]) | (
+                    (self._priority[member] == self._priority[shown]) & (d < depth[pixels[at]]))
+                take = (p >= 0) & (d <= copy_limit[at]) & better
+                index[pixels[at[take]]] = member
+                depth[pixels[at[take]]] = d[take]
+
+    def _element_scene(self, element: int):
+        """Embree scene of one element's faces (built once)."""
+        if element not in self._element_scenes:
+            start, end = self.ranges[element]
+            self._element_scenes[element] = _embree_scene(self.vertices, self.scene.faces[start:end])
+        return self._element_scenes[element]
 
     def full_silhouette_px(self, camera: Camera, cam_from_world: npt.ArrayLike, elements: list[int],
                            margin: float = DEFAULT_AMODAL_MARGIN) -> dict[int, int]:
@@ -143,9 +193,6 @@ class ReferenceRenderer:
             if element not in self.ranges:
                 out[element] = 0
                 continue
-            if element not in self._element_scenes:
-                start, end = self.ranges[element]
-                self._element_scenes[element] = _embree_scene(self.vertices, self.scene.faces[start:end])
-            prim, _ = _cast(self._element_scenes[element], centre, directions)
+            prim, _ = _cast(self._element_scene(element), centre, directions)
             out[element] = int((prim >= 0).sum())
         return out

@@ -5,8 +5,8 @@ problem, before the output folder is touched: the storage options, the category 
 file (syntax, schema, .ifczip expansion limits), the schedule, each observation's as-built table,
 reconstruction and registration, and the photos' presence; remote inputs too (from their current copy
 in the cache, or a scratch download outside OUT when new or changed). What an earlier run already
-parsed from the same bytes (the model cache, the schedule cache, an observation's camera digest) is
-not parsed again, so a rerun stays cheap.
+parsed from the same bytes (the user's model cache, shared by every output folder; the output's schedule
+cache and each observation's camera digest) is not parsed again, so a rerun stays cheap.
 """
 
 from __future__ import annotations
@@ -37,10 +37,10 @@ def parsed(path: str | Path, what: str, parse: Callable[[], T]) -> T:
 
 def check_site_inputs(site: Site, dates: Sequence[str] | None, site_out: str | Path) -> None:
     """Parse every input of `site` for the observations of `dates` (all: None); ValueError naming the
-    file (or URL) and the problem. `site_out` (OUT/<name>) is only read: its caches say what was
-    parsed before. A remote input whose copy in the cache is current (by the storage's fingerprint) is
-    parsed from that copy; a new or changed one is downloaded to a scratch folder outside OUT, parsed
-    there and dropped (the run fetches it again into its cache)."""
+    file (or URL) and the problem. `site_out` (OUT/<name>) and the user's model cache are only read:
+    their caches say what was parsed before. A remote input whose copy in the cache is current (by the
+    storage's fingerprint) is parsed from that copy; a new or changed one is downloaded to a scratch
+    folder outside OUT, parsed there and dropped (the run fetches it again into its cache)."""
     from bimlabel_core.storage.options import check_storage_options
 
     check_storage_options(site)
@@ -126,14 +126,15 @@ def _check_images(site: Site, images: str, key: str) -> None:
 
 def _check_ifc_files(site: Site, paths: list[str], config, cache: Path) -> None:
     """Each IFC file opens (syntax, schema, zip limits) and, without a schedule.csv, its own 4D data
-    reads; unless the model cache already holds a model made from exactly these files (and, without a
-    schedule.csv, the schedule cache a table or finding made from them)."""
+    reads; unless the user's model cache already holds a model made from exactly these files (and,
+    without a schedule.csv, the output's schedule cache a table or finding made from them)."""
     from bimlabel_core.bim.ifc_model import IngestSettings, ZipLimits, open_ifc
-    from bimlabel_core.bim.model_cache import model_cache_folder
+    from bimlabel_core.bim.model_cache import is_cached_model, model_cache_dir, model_cache_folder
     from bimlabel_core.fourd.schedule import ifc_schedule_or_none
 
-    folder = model_cache_folder(paths, IngestSettings(categories=config), cache / "models")  # as the run keys it
-    if (folder / "meta.json").is_file() and (site.schedule or _schedule_cached(cache, folder.name)):
+    # keyed as the run keys it (tasks/model.py)
+    folder = model_cache_folder(paths, IngestSettings(categories=config), model_cache_dir(site.cache))
+    if is_cached_model(folder) and (site.schedule or _schedule_cached(cache, folder.name)):
         return
     limits = ZipLimits(site.model.ifczip_max_bytes, site.model.ifczip_max_ratio)
     for path in paths:

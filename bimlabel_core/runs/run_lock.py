@@ -95,9 +95,11 @@ def _write_holder(fd: int) -> None:
     os.pwrite(fd, data, 0)
 
 
-LEFTOVER_FOLDERS = ("", "report", "report/visibility", "cache", "cache/batches", "cache/models", "cache/inputs")
+LEFTOVER_FOLDERS = ("", "report", "report/visibility", "cache", "cache/batches", "cache/inputs")
 """Folders of OUT/<site> where runs write temporaries; the folders in cache/observations and cache/inputs,
-and every folder below cache/images, too."""
+and every folder below cache/images, too. (The models are in the user's model cache, which cleans up
+after killed writers itself: bimlabel_core.files.user_cache.evict; a cache/models of older versions is
+left alone.)"""
 
 
 def remove_run_leftovers(site_out: str | os.PathLike[str]) -> list[Path]:

@@ -99,16 +99,22 @@ def _subset(model, keep: np.ndarray):
                     model.source_files)
 
 
-def write_reconstruction(folder: Path, camera: Camera, names: list[str], poses: list[np.ndarray]) -> Path:
-    """A COLMAP text model: one camera, one image per name with its pose (SfM frame = BIM frame)."""
+def write_reconstruction(folder: Path, camera: Camera | list[Camera], names: list[str], poses: list[np.ndarray]
+                         ) -> Path:
+    """A COLMAP text model: one image per name with its pose (SfM frame = BIM frame), all seen by one
+    camera, or with a list of cameras each by its own (COLMAP's default without single_camera)."""
     import pycolmap
 
     reconstruction = pycolmap.Reconstruction()
-    cam = camera.to_pycolmap()
-    cam.camera_id = 1
-    reconstruction.add_camera_with_trivial_rig(cam)
+    cameras = camera if isinstance(camera, list) else [camera]
+    if len(cameras) not in (1, len(names)):
+        raise ValueError(f"write_reconstruction: {len(cameras)} cameras for {len(names)} images")
+    for camera_id, each in enumerate(cameras, start=1):
+        cam = each.to_pycolmap()
+        cam.camera_id = camera_id
+        reconstruction.add_camera_with_trivial_rig(cam)
     for image_id, (name, pose) in enumerate(zip(names, poses, strict=True), start=1):
-        image = pycolmap.Image(name=name, camera_id=1, image_id=image_id)
+        image = pycolmap.Image(name=name, camera_id=image_id if len(cameras) > 1 else 1, image_id=image_id)
         reconstruction.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pose))
     folder.mkdir(parents=True, exist_ok=True)
     reconstruction.write_text(str(folder))

@@ -76,7 +76,8 @@ def test_a_rerun_with_nothing_changed_is_byte_identical(clean_run, truth_site):
     imported = {line.rsplit("|", 1)[1].strip() for line in result.stderr.splitlines()
                 if line.startswith("import time:")}
     assert "prefect" in imported
-    assert not imported & {"numba", "pycolmap", "cv2", "pycocotools", "pyarrow.dataset", "ifcopenshell", "fastapi"}
+    heavy = imported & {"numba", "pycolmap", "cv2", "pycocotools", "pyarrow.dataset", "ifcopenshell", "fastapi"}
+    assert not heavy, heavy
 
 
 def test_a_rerun_keeps_the_dataset_in_place_unless_its_inputs_changed(clean_run, truth_site, tmp_path):

@@ -1,0 +1,635 @@
+"""The numba backend's per-camera ray tables: every pixel's ray, and the ray boxes of its tiles.
+
+A pixel's ray is its normalised image-plane point (x/z, y/z) under the camera's lens model. For an
+undistorted camera it is an affine function of the pixel centre and needs no table. For a distorted
+camera the lens model's exact inverse is solved on a lattice of pixel centres every TILE pixels, and a
+tile's pixels take the bicubic (Lagrange) interpolation of the 4 x 4 nodes around it, whose error,
+bounded from the lattice's fourth differences, stays below RAY_TOLERANCE (below the rounding of the
+float32 table it fills). A tile where that bound does not hold, or whose nodes do not all have a ray
+(the rim of a fisheye's field of view), has its pixels solved one by one. A 20 MP camera so costs about
+316,000 solves instead of 20 million, and a camera of its own per photo (COLMAP's default) little more
+than one shared by all.
+
+Outside the image (the canvas of full silhouettes) a pixel's ray is interpolated bilinearly within its
+tile between the tile's corner rays, which come the same way from a coarser lattice (every MARGIN_STEP
+tiles, within MARGIN_TOLERANCE; error far below a pixel). Wherever rays are affine or bilinear in the
+pixel, a tile's ray box is found from its corners, not pixel by pixel.
+"""
+
+from __future__ import annotations
+
+import threading
+import weakref
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numba
+import numpy as np
+import numpy.typing as npt
+
+from bimlabel_core.cameras.camera_models import Camera, cam_from_img, grid_rays
+from bimlabel_core.render.camera_cache import CameraCache
+
+TILE = 8
+"""Tile side, pixels: a tile's pixels are the 64 bits of one mask (full silhouettes)."""
+PINHOLE_RAYS = 0
+"""Canvas.kind of an undistorted camera: a pixel's ray is an affine function of its centre (fx, fy, cx, cy)."""
+TABULATED_RAYS = 1
+"""Canvas.kind of a distorted camera: the rays of the image's pixels are a table (_Rays.grid); outside the
+image they are interpolated between the exact rays at the tile corners (_Rays.corners)."""
+
+
+class Canvas(NamedTuple):
+    """The pixel grid a kernel draws on and how its rays are found: the image widened by (mx, my) pixels
+    on each side, canvas pixel (r, c) being image pixel (r - my, c - mx)."""
+
+    kind: int
+    """PINHOLE_RAYS or TABULATED_RAYS."""
+    fx: float
+    """Focal length [px] of an undistorted camera, horizontal (0 for a distorted camera)."""
+    fy: float
+    """Focal length [px] of an undistorted camera, vertical (0 for a distorted camera)."""
+    cx: float
+    """Principal point [px] of an undistorted camera, horizontal (0 for a distorted camera)."""
+    cy: float
+    """Principal point [px] of an undistorted camera, vertical (0 for a distorted camera)."""
+    mx: int
+    """Canvas margin left and right of the image, pixels."""
+    my: int
+    """Canvas margin above and below the image, pixels."""
+    height: int
+    """Image height, pixels."""
+    width: int
+    """Image width, pixels."""
+    canvas_h: int
+    """height + 2 my."""
+    canvas_w: int
+    """width + 2 mx."""
+
+
+class TileTable(NamedTuple):
+    """The ray boxes of a canvas's tiles, by which the kernels skip the tiles and rows a face misses."""
+
+    nodes: npt.NDArray[np.float64]
+    """(n, 4) float64 ray boxes (xmin, xmax, ymin, ymax) of a pyramid of tiles, finest level first:
+    tile (ti, tj) is node ti * tiles_w + tj (_pyramid)."""
+    level_info: npt.NDArray[np.int64]
+    """(levels, 4) int64 per pyramid level: first node, rows, columns, tile rows per node."""
+    rows: npt.NDArray[np.float32]
+    """(tiles_h * TILE, tiles_w, 4) float32 ray box of each tile's row of pixels, widened by a float32
+    step (for the main pass of a distorted camera; (1, 1, 4) otherwise)."""
+    valid: npt.NDArray[np.uint64]
+    """(tiles_h, tiles_w) uint64 mask of each tile's pixels that have a ray (bit (r % TILE) * TILE + c % TILE)."""
+    deviation: npt.NDArray[np.float32]
+    """(height, tj_end - tj_first, 2) float32 per image row and tile column over the image: how far the
+    row's true rays stray from the line between its end rays (_fill_image, _row_deviation; a distorted
+    camera only, (1, 1, 2) zeros otherwise)."""
+    tj_first: int
+    """First canvas tile column lying wholly over the image."""
+    tj_end: int
+    """End (exclusive) of the canvas tile columns lying wholly over the image."""
+
+
+RAY_TOLERANCE = 1e-8
+"""Largest error of an interpolated image ray (normalised units; 4e-5 px at a focal length of 4,000 px,
+below the float32 rounding of the table: 3e-8 at |x| = 0.5)."""
+MARGIN_TOLERANCE = 1e-6
+"""Largest error of an interpolated tile-corner ray outside the image (full silhouettes only)."""
+MARGIN_STEP = 4
+"""Tiles between the exact nodes of the lattice outside the image."""
+BOUND_SAFETY = 4.0
+"""The interpolation error bound is this many times its estimate from the lattice's fourth differences
+(which the error follows to within a few per cent for the lens models' smooth inverses)."""
+_LAGRANGE_MAX = 0.5625 / 24
+"""The largest |(t + 1) t (t - 1) (t - 2)| / 24 for t in [0, 1]: a cubic's error over h^4 times the
+fourth derivative."""
+
+
+class _Rays:
+    """The ray tables of one camera on a canvas: its image widened by (mx, my) pixels on each side.
+
+    canvas: the Canvas; grid: (height, width, 2) float32 rays of the image pixels of a distorted camera,
+    NaN where a pixel has none ((1, 1, 2) zeros for an undistorted one); corners: (tiles_h + 1,
+    tiles_w + 1, 2) float64 rays at the canvas tile corners, for the pixels outside the image of a
+    distorted camera ((1, 1, 2) zeros without a margin or distortion); tiles: the TileTable; exact_tiles:
+    how many tiles of the image had their rays solved pixel by pixel.
+    """
+
+    def __init__(self, canvas: Canvas, grid: np.ndarray, corners: np.ndarray, tiles: TileTable,
+                 exact_tiles: int = 0):
+        self.canvas, self.grid, self.corners, self.tiles = canvas, grid, corners, tiles
+        self.tiles_h = -(-canvas.canvas_h // TILE)
+        self.exact_tiles = exact_tiles
+
+
+def image_rays(camera: Camera, take: Callable[[tuple, type], np.ndarray] = np.empty) -> _Rays:
+    """The tables of camera's image (no margin); take(shape, dtype) gives the large arrays (ArrayPool:
+    those of a camera's tables no longer used, so that a camera per photo does not fault in fresh
+    memory every time)."""
+    height, width = camera.height, camera.width
+    tiles_h, tiles_w = -(-height // TILE), -(-width // TILE)
+    zeros2, zeros4 = np.zeros((1, 1, 2), np.float32), np.zeros((1, 1, 4), np.float32)
+    if camera.is_pinhole:
+        canvas = Canvas(PINHOLE_RAYS, *_pinhole(camera), 0, 0, height, width, height, width)
+        nodes, level_info, bounds = _pyramid(tiles_h, tiles_w, take)
+        valid = take((tiles_h, tiles_w), np.uint64)
+        _affine_tile_bounds(canvas, bounds, valid)
+        _pyramid_levels(nodes, level_info)
+        tiles = TileTable(nodes, level_info, zeros4, valid, zeros2, 0, width // TILE)
+        return _Rays(canvas, zeros2, np.zeros((1, 1, 2)), tiles)
+    canvas = Canvas(TABULATED_RAYS, 0.0, 0.0, 0.0, 0.0, 0, 0, height, width, height, width)
+    # nodes at the pixel centres TILE k + 0.5, k = -2 .. tiles + 2: every tile's 4 x 4 stencil and the
+    # fourth differences that bound its error
+    lattice = grid_rays(camera, np.arange(-2, tiles_w + 3) * TILE + 0.5, np.arange(-2, tiles_h + 3) * TILE + 0.5)
+    slot = _lattice_slots(lattice, tiles_h, tiles_w, RAY_TOLERANCE)
+    exact = _exact_tile_rays(camera, slot, height, width)
+    nodes, level_info, bounds = _pyramid(tiles_h, tiles_w, take)
+    grid, valid = take((height, width, 2), np.float32), take((tiles_h, tiles_w), np.uint64)
+    rows, deviation = take((tiles_h * TILE, tiles_w, 4), np.float32), take((height, width // TILE, 2), np.float32)
+    _fill_image(lattice, slot, exact, bounds, grid, rows, valid, deviation)
+    _pyramid_levels(nodes, level_info)
+    tiles = TileTable(nodes, level_info, rows, valid, deviation, 0, width // TILE)
+    return _Rays(canvas, grid, np.zeros((1, 1, 2)), tiles, int((slot >= 0).sum()))
+
+
+def margin_rays(camera: Camera, margin_px: tuple[int, int], image: _Rays,
+                take: Callable[[tuple, type], np.ndarray] = np.empty) -> _Rays:
+    """The tables of camera's image widened by margin_px (mx, my) pixels on each side; `image` is the
+    camera's image_rays (its grid, and where the margins are whole tiles its tile tables, are reused);
+    take: as image_rays'."""
+    mx, my = (int(m) for m in margin_px)
+    height, width = camera.height, camera.width
+    canvas_w, canvas_h = width + 2 * mx, height + 2 * my
+    tj_first = -(-mx // TILE)
+    tj_end = max(tj_first, (mx + width) // TILE)
+    zeros2, zeros4 = np.zeros((1, 1, 2), np.float32), np.zeros((1, 1, 4), np.float32)
+    if camera.is_pinhole:
+        canvas = Canvas(PINHOLE_RAYS, *_pinhole(camera), mx, my, height, width, canvas_h, canvas_w)
+        nodes, level_info, bounds = _pyramid(-(-canvas_h // TILE), -(-canvas_w // TILE), take)
+        valid = take(bounds.shape[:2], np.uint64)
+        _affine_tile_bounds(canvas, bounds, valid)
+        _pyramid_levels(nodes, level_info)
+        tiles = TileTable(nodes, level_info, zeros4, valid, zeros2, tj_first, tj_end)
+        return _Rays(canvas, zeros2, np.zeros((1, 1, 2)), tiles)
+    canvas = Canvas(TABULATED_RAYS, 0.0, 0.0, 0.0, 0.0, mx, my, height, width, canvas_h, canvas_w)
+    corners = _margin_corners(camera, canvas, take)
+    aligned = mx % TILE == 0 and my % TILE == 0
+    image_bounds = image.tiles.nodes[:image.tiles.valid.size].reshape(*image.tiles.valid.shape, 4)
+    nodes, level_info, bounds = _pyramid(-(-canvas_h // TILE), -(-canvas_w // TILE), take)
+    valid = take(bounds.shape[:2], np.uint64)
+    _canvas_tile_bounds(canvas, image.grid, corners, image_bounds, image.tiles.valid, aligned, bounds, valid)
+    _pyramid_levels(nodes, level_info)
+    # how far the rows' rays over the image stray from the line between their end rays (silhouettes
+    # fill rows by intervals): the image's own table where the tiles line up
+    deviation = image.tiles.deviation if aligned else _row_deviation(image.grid, mx, tj_first, tj_end)
+    tiles = TileTable(nodes, level_info, zeros4, valid, deviation, tj_first, tj_end)
+    return _Rays(canvas, image.grid, corners, tiles)
+
+
+class CameraTables:
+    """The ray tables the numba backend keeps per camera, each built once and kept while among the
+    CameraCache's most recently used: a camera's image tables (image_rays), and per full-silhouette
+    margin those of the widened canvas (margin_rays). About 450 MB for a 20 MP distorted camera, built in
+    a fraction of a second. They depend on the camera alone (cameras equal to the last bit share them),
+    so renderers of several scenes may share one."""
+
+    def __init__(self) -> None:
+        self._pool = ArrayPool()
+        self._images = CameraCache(evicted=self._pool.retire)
+        self._margins = CameraCache(evicted=self._pool.retire)
+
+    def canvas(self, camera: Camera, margin_px: tuple[int, int]) -> _Rays:
+        """The tables of camera's image widened by margin_px (mx, my) pixels on each side."""
+        pool = self._pool
+        image = self._images.get(camera, lambda: pool.register(image_rays(camera, pool.take)))
+        if tuple(margin_px) == (0, 0):
+            return image
+        return self._margins.get((camera, tuple(margin_px)),
+                                 lambda: pool.register(margin_rays(camera, margin_px, image, pool.take)))
+
+    def clear(self) -> None:
+        """Drop every camera's tables and the arrays kept for reuse (the next photo of a camera builds
+        its tables again)."""
+        self._images.clear()
+        self._margins.clear()
+        self._pool.clear()
+
+    def __len__(self) -> int:
+        """Canvases whose tables are kept."""
+        return len(self._images) + len(self._margins)
+
+
+class ArrayPool:
+    """The large arrays of camera tables no longer kept (CameraCache evictions), handed out again for
+    the next camera's tables of the same shapes, so that a camera per photo does not fault in fresh
+    memory for every photo. Every table that uses an array is registered (weakly); an array is handed out
+    only once all of them are gone (a renderer still drawing with evicted tables keeps them alive). At
+    most KEPT_BYTES are kept, the most recently retired first."""
+
+    KEPT_BYTES = 1 << 30
+    """Memory the pool may hold, bytes (the tables of about two 20 MP cameras)."""
+
+    def __init__(self) -> None:
+        self._free: list[np.ndarray] = []
+        self._users: dict[int, list[weakref.ref]] = {}
+        self._lock = threading.Lock()
+
+    def register(self, rays: _Rays) -> _Rays:
+        """Record that `rays` uses its arrays; returns it."""
+        with self._lock:
+            for array in _arrays_of(rays):
+                users = self._users.setdefault(id(array), [])
+                users[:] = [u for u in users if u() is not None]
+                users.append(weakref.ref(rays))
+        return rays
+
+    def retire(self, rays: _Rays) -> None:
+        """Offer the arrays of evicted tables for reuse."""
+        with self._lock:
+            for array in _arrays_of(rays):
+                if not any(a is array for a in self._free):
+                    self._free.insert(0, array)
+            total = 0
+            for k, array in enumerate(self._free):
+                total += array.nbytes
+                if total > self.KEPT_BYTES:
+                    for dropped in self._free[k:]:
+                        self._users.pop(id(dropped), None)
+                    del self._free[k:]
+                    break
+
+    def take(self, shape: tuple, dtype) -> np.ndarray:
+        """An array of shape and dtype, contents undefined: a retired one no table uses, else a new one."""
+        shape, dtype = tuple(int(n) for n in shape), np.dtype(dtype)
+        with self._lock:
+            for k, array in enumerate(self._free):
+                if array.shape == shape and array.dtype == dtype and all(
+                        u() is None for u in self._users.get(id(array), ())):
+                    self._users.pop(id(array), None)
+                    return self._free.pop(k)
+        return np.empty(shape, dtype)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._free.clear()
+            self._users.clear()
+
+
+def _arrays_of(rays: _Rays) -> list[np.ndarray]:
+    """The large arrays a table owns or shares (not views, not the tiny placeholders)."""
+    arrays = (rays.grid, rays.corners, rays.tiles.nodes, rays.tiles.rows, rays.tiles.valid, rays.tiles.deviation)
+    return [a for a in arrays if a.size >= 1 << 16 and a.base is None]
+
+
+def _exact_tile_rays(camera: Camera, slot: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(n, TILE, TILE, 2) float64 exact rays of the pixels of every image tile with a slot (in slot
+    order), NaN where a pixel has none or lies outside the image."""
+    if slot.max(initial=-1) < 0:
+        return np.full((0, TILE, TILE, 2), np.nan)
+    ti, tj = np.nonzero(slot >= 0)
+    order = np.argsort(slot[ti, tj])
+    ti, tj = ti[order], tj[order]
+    out = np.full((len(ti), TILE, TILE, 2), np.nan)
+    if not len(ti):
+        return out
+    offsets = np.arange(TILE)
+    rows = np.broadcast_to((ti[:, None] * TILE + offsets)[:, :, None], (len(ti), TILE, TILE))
+    cols = np.broadcast_to((tj[:, None] * TILE + offsets)[:, None, :], (len(ti), TILE, TILE))
+    inside = (rows < height) & (cols < width)
+    out[inside] = cam_from_img(camera, np.stack([cols[inside] + 0.5, rows[inside] + 0.5], axis=1))
+    return out
+
+
+def _margin_corners(camera: Camera, canvas: Canvas, take: Callable[[tuple, type], np.ndarray]) -> np.ndarray:
+    """(tiles_h + 1, tiles_w + 1, 2) float64 rays at the canvas tile corners (image pixel positions
+    (TILE j - mx + 0.5, TILE i - my + 0.5)): bicubic between exact nodes every MARGIN_STEP tiles where
+    that is within MARGIN_TOLERANCE, solved exactly elsewhere, NaN deep in a region without rays."""
+    tiles_h, tiles_w = -(-canvas.canvas_h // TILE), -(-canvas.canvas_w // TILE)
+    step = MARGIN_STEP * TILE
+    cells_h, cells_w = -(-tiles_h // MARGIN_STEP), -(-tiles_w // MARGIN_STEP)
+    lattice = grid_rays(camera, np.arange(-2, cells_w + 3) * step - canvas.mx + 0.5,
+                        np.arange(-2, cells_h + 3) * step - canvas.my + 0.5)
+    slot = _lattice_slots(lattice, cells_h, cells_w, MARGIN_TOLERANCE)
+    corners = take((tiles_h + 1, tiles_w + 1, 2), np.float64)
+    _corners_from_lattice(lattice, slot, corners)
+    if slot.max(initial=-1) >= 0:
+        i, j = np.nonzero(_corner_cells(slot, tiles_h, tiles_w) >= 0)
+        points = np.stack([j * TILE - canvas.mx + 0.5, i * TILE - canvas.my + 0.5], axis=1).astype(np.float64)
+        corners[i, j] = cam_from_img(camera, points)
+    return corners
+
+
+@numba.njit(cache=True, inline="always")
+def _ray(canvas, grid, corners, r, c):
+    """Normalised-plane ray (x/z, y/z) of canvas pixel (r, c) (grid, corners: see _Rays); NaN where
+    undefined."""
+    if canvas.kind == PINHOLE_RAYS:
+        return (c - canvas.mx + 0.5 - canvas.cx) / canvas.fx, (r - canvas.my + 0.5 - canvas.cy) / canvas.fy
+    ir, ic = r - canvas.my, c - canvas.mx
+    if 0 <= ir < canvas.height and 0 <= ic < canvas.width:
+        return np.float64(grid[ir, ic, 0]), np.float64(grid[ir, ic, 1])
+    i, j = r // TILE, c // TILE
+    a, b = (r - i * TILE) / TILE, (c - j * TILE) / TILE
+    x = ((1 - a) * ((1 - b) * corners[i, j, 0] + b * corners[i, j + 1, 0])
+         + a * ((1 - b) * corners[i + 1, j, 0] + b * corners[i + 1, j + 1, 0]))
+    y = ((1 - a) * ((1 - b) * corners[i, j, 1] + b * corners[i, j + 1, 1])
+         + a * ((1 - b) * corners[i + 1, j, 1] + b * corners[i + 1, j + 1, 1]))
+    return x, y
+
+
+@numba.njit(cache=True, parallel=True)
+def _row_deviation(grid, mx, tj_first, tj_end):
+    """Per image row and canvas tile column over the image: the largest |x - line| and |y - line| of
+    the tile row's rays, line being the straight interpolation between its first and last ray
+    (float32, rounded up)."""
+    height = grid.shape[0]
+    out = np.zeros((height, max(0, tj_end - tj_first), 2), np.float32)
+    for r in numba.prange(height):
+        for k in range(tj_end - tj_first):
+            c0 = (tj_first + k) * TILE - mx
+            x0, y0 = np.float64(grid[r, c0, 0]), np.float64(grid[r, c0, 1])
+            dx = (np.float64(grid[r, c0 + TILE - 1, 0]) - x0) / (TILE - 1)
+            dy = (np.float64(grid[r, c0 + TILE - 1, 1]) - y0) / (TILE - 1)
+            ex, ey = 0.0, 0.0
+            for u in range(TILE):
+                ex = max(ex, abs(np.float64(grid[r, c0 + u, 0]) - (x0 + dx * u)))
+                ey = max(ey, abs(np.float64(grid[r, c0 + u, 1]) - (y0 + dy * u)))
+            if not (np.isfinite(ex) and np.isfinite(ey)):
+                ex, ey = np.inf, np.inf
+            out[r, k, 0] = np.nextafter(np.float32(ex), np.float32(np.inf))
+            out[r, k, 1] = np.nextafter(np.float32(ey), np.float32(np.inf))
+    return out
+
+
+def _pinhole(camera: Camera) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) of a camera without distortion."""
+    k = camera.calibration_matrix()
+    return float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])
+
+
+def _pyramid(tiles_h: int, tiles_w: int, take: Callable[[tuple, type], np.ndarray] = np.empty
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """An empty pyramid of (xmin, xmax, ymin, ymax) boxes over tiles_h x tiles_w tiles, finest level
+    first, flattened (nodes), its level_info rows (offset, rows, cols, tile rows per node), and its finest
+    level as a (tiles_h, tiles_w, 4) view for the tile boxes to be written into; _pyramid_levels then
+    fills the levels above (a node's box spans the boxes of its 2 x 2 children)."""
+    rows, cols = tiles_h, tiles_w
+    info, offset, span = [], 0, 1
+    while True:
+        info.append((offset, rows, cols, span))
+        offset += rows * cols
+        if rows == 1 and cols == 1:
+            break
+        rows, cols, span = -(-rows // 2), -(-cols // 2), span * 2
+    nodes = take((offset, 4), np.float64)
+    return nodes, np.array(info, np.int64), nodes[:tiles_h * tiles_w].reshape(tiles_h, tiles_w, 4)
+
+
+@numba.njit(cache=True, parallel=True)
+def _pyramid_levels(nodes, level_info):
+    """Fill the levels above the finest of `nodes` (_pyramid), one after the other."""
+    for lv in range(1, level_info.shape[0]):
+        below, rows_below, cols_below = level_info[lv - 1, 0], level_info[lv - 1, 1], level_info[lv - 1, 2]
+        offset, rows, cols = level_info[lv, 0], level_info[lv, 1], level_info[lv, 2]
+        for i in numba.prange(rows):
+            for j in range(cols):
+                x0, x1, y0, y1 = np.inf, -np.inf, np.inf, -np.inf
+                for di in range(2):
+                    for dj in range(2):
+                        ii, jj = 2 * i + di, 2 * j + dj
+                        if ii < rows_below and jj < cols_below:
+                            n = below + ii * cols_below + jj
+                            x0, x1 = min(x0, nodes[n, 0]), max(x1, nodes[n, 1])
+                            y0, y1 = min(y0, nodes[n, 2]), max(y1, nodes[n, 3])
+                n = offset + i * cols + j
+                nodes[n, 0], nodes[n, 1], nodes[n, 2], nodes[n, 3] = x0, x1, y0, y1
+
+
+@numba.njit(cache=True, parallel=True)
+def _lattice_slots(lattice, cells_h, cells_w, tolerance):
+    """Per lattice cell (cells_h, cells_w): -1 where the bicubic interpolation of the lattice is within
+    `tolerance` (bounded from its fourth differences) or where every node of the cell's stencil has no
+    ray (deep in a region without rays); else a running slot number (the cells to solve exactly).
+    lattice: (cells_h + 5, cells_w + 5, 2) nodes k = -2 .. cells + 2 of each axis (index k + 2)."""
+    fails = np.zeros((cells_h, cells_w), np.bool_)
+    for ci in numba.prange(cells_h):
+        for cj in range(cells_w):
+            finite, defined, bound = True, False, 0.0
+            for a in range(6):  # the stencil's nodes ci-1 .. ci+2, with two more for the differences
+                for b in range(6):
+                    for k in range(2):
+                        v = lattice[ci + a, cj + b, k]
+                        finite = finite and np.isfinite(v)
+                        defined = defined or np.isfinite(v)
+            if finite:
+                for k in range(2):
+                    for m in range(4):  # fourth differences along and across the stencil's lines
+                        for centre in range(2, 4):
+                            along = _fourth_difference(lattice, ci + 1 + m, cj + centre - 2, 0, 1, k)
+                            across = _fourth_difference(lattice, ci + centre - 2, cj + 1 + m, 1, 0, k)
+                            bound = max(bound, abs(along) + abs(across))
+            fails[ci, cj] = defined and not (finite and BOUND_SAFETY * _LAGRANGE_MAX * bound <= tolerance)
+    slot = np.full((cells_h, cells_w), -1, np.int64)
+    n = 0
+    for ci in range(cells_h):
+        for cj in range(cells_w):
+            if fails[ci, cj]:
+                slot[ci, cj] = n
+                n += 1
+    return slot
+
+
+@numba.njit(cache=True, inline="always")
+def _fourth_difference(lattice, i, j, di, dj, k):
+    """Component k's fourth difference of the five nodes (i + q di, j + q dj), q = 0 .. 4."""
+    return (lattice[i, j, k] - 4.0 * lattice[i + di, j + dj, k] + 6.0 * lattice[i + 2 * di, j + 2 * dj, k]
+            - 4.0 * lattice[i + 3 * di, j + 3 * dj, k] + lattice[i + 4 * di, j + 4 * dj, k])
+
+
+@numba.njit(cache=True, inline="always")
+def _lagrange(t):
+    """Cubic Lagrange weights of the nodes -1, 0, 1, 2 at t in [0, 1)."""
+    return (-t * (t - 1.0) * (t - 2.0) / 6.0, (t + 1.0) * (t - 1.0) * (t - 2.0) / 2.0,
+            -(t + 1.0) * t * (t - 2.0) / 2.0, (t + 1.0) * t * (t - 1.0) / 6.0)
+
+
+@numba.njit(cache=True, parallel=True)
+def _fill_image(lattice, slot, exact, bounds, grid, rows, valid, deviation):
+    """The image tables of a distorted camera from its lattice (_lattice_slots, one cell per tile): the
+    float32 rays of every pixel (bicubic, or the exact rays of a tile with a slot), and per tile its ray
+    box, its rows' boxes (widened by a float32 step), the mask of its pixels with a ray, and per image
+    row and whole tile column how far the row's rays stray from the line between its end rays, into
+    bounds (tiles_h, tiles_w, 4), grid (height, width, 2), rows (tiles_h TILE, tiles_w, 4), valid
+    (tiles_h, tiles_w) and deviation (height, width // TILE, 2)."""
+    tiles_h, tiles_w = slot.shape
+    height, width = grid.shape[0], grid.shape[1]
+    whole_w = width // TILE
+    weights = np.empty((TILE, 4))
+    for u in range(TILE):
+        weights[u, 0], weights[u, 1], weights[u, 2], weights[u, 3] = _lagrange(u / TILE)
+    for ti in numba.prange(tiles_h):
+        xs, ys = np.empty(TILE), np.empty(TILE)
+        for tj in range(tiles_w):
+            s = slot[ti, tj]
+            n = min(TILE, width - tj * TILE)
+            x0, x1, y0, y1 = np.inf, -np.inf, np.inf, -np.inf
+            bits = np.uint64(0)
+            for a in range(TILE):
+                r = ti * TILE + a
+                rx0, rx1, ry0, ry1 = np.inf, -np.inf, np.inf, -np.inf
+                if r < height:
+                    if s < 0:  # the row's values at the stencil's four node columns, then along the row
+                        wv = weights[a]
+                        q0x, q1x = _column(lattice, ti, tj, wv, 0), _column(lattice, ti, tj + 1, wv, 0)
+                        q2x, q3x = _column(lattice, ti, tj + 2, wv, 0), _column(lattice, ti, tj + 3, wv, 0)
+                        q0y, q1y = _column(lattice, ti, tj, wv, 1), _column(lattice, ti, tj + 1, wv, 1)
+                        q2y, q3y = _column(lattice, ti, tj + 2, wv, 1), _column(lattice, ti, tj + 3, wv, 1)
+                        for u in range(n):
+                            w0, w1, w2, w3 = weights[u, 0], weights[u, 1], weights[u, 2], weights[u, 3]
+                            xs[u] = np.float32(w0 * q0x + w1 * q1x + w2 * q2x + w3 * q3x)
+                            ys[u] = np.float32(w0 * q0y + w1 * q1y + w2 * q2y + w3 * q3y)
+                    else:
+                        for u in range(n):
+                            xs[u], ys[u] = np.float32(exact[s, a, u, 0]), np.float32(exact[s, a, u, 1])
+                    for u in range(n):
+                        x, y = xs[u], ys[u]
+                        grid[r, tj * TILE + u, 0], grid[r, tj * TILE + u, 1] = x, y
+                        if np.isfinite(x) and np.isfinite(y):
+                            rx0, rx1, ry0, ry1 = min(rx0, x), max(rx1, x), min(ry0, y), max(ry1, y)
+                            bits |= np.uint64(1) << np.uint64(a * TILE + u)
+                    if n == TILE and tj < whole_w:
+                        dx, dy = (xs[TILE - 1] - xs[0]) / (TILE - 1), (ys[TILE - 1] - ys[0]) / (TILE - 1)
+                        ex, ey = 0.0, 0.0
+                        for u in range(1, TILE - 1):
+                            ex = max(ex, abs(xs[u] - (xs[0] + dx * u)))
+                            ey = max(ey, abs(ys[u] - (ys[0] + dy * u)))
+                        if not (np.isfinite(ex) and np.isfinite(ey) and np.isfinite(dx) and np.isfinite(dy)):
+                            ex, ey = np.inf, np.inf
+                        deviation[r, tj, 0] = np.nextafter(np.float32(ex), np.float32(np.inf))
+                        deviation[r, tj, 1] = np.nextafter(np.float32(ey), np.float32(np.inf))
+                x0, x1, y0, y1 = min(x0, rx0), max(x1, rx1), min(y0, ry0), max(y1, ry1)
+                rows[r, tj, 0] = np.nextafter(np.float32(rx0), np.float32(-np.inf))
+                rows[r, tj, 1] = np.nextafter(np.float32(rx1), np.float32(np.inf))
+                rows[r, tj, 2] = np.nextafter(np.float32(ry0), np.float32(-np.inf))
+                rows[r, tj, 3] = np.nextafter(np.float32(ry1), np.float32(np.inf))
+            valid[ti, tj] = bits
+            bounds[ti, tj, 0], bounds[ti, tj, 1], bounds[ti, tj, 2], bounds[ti, tj, 3] = x0, x1, y0, y1
+
+
+@numba.njit(cache=True, inline="always")
+def _column(lattice, ti, j, wv, k):
+    """Component k at lattice column j - 1 (a stencil column of tile row ti), interpolated down to the
+    row whose weights are wv."""
+    return (wv[0] * lattice[ti + 1, j + 1, k] + wv[1] * lattice[ti + 2, j + 1, k]
+            + wv[2] * lattice[ti + 3, j + 1, k] + wv[3] * lattice[ti + 4, j + 1, k])
+
+
+@numba.njit(cache=True, parallel=True)
+def _corners_from_lattice(lattice, slot, corners):
+    """Into corners (tiles_h + 1, tiles_w + 1, 2): the tile-corner rays, bicubic in the lattice cells
+    (MARGIN_STEP tiles each) without a slot; NaN in the cells with one (solved exactly by the caller:
+    _corner_cells) and in the cells without rays. Corner i lies in cell min(i // MARGIN_STEP, cells - 1)."""
+    cells_h, cells_w = slot.shape
+    tiles_h, tiles_w = corners.shape[0] - 1, corners.shape[1] - 1
+    weights = np.empty((MARGIN_STEP + 1, 4))
+    for u in range(MARGIN_STEP + 1):
+        weights[u, 0], weights[u, 1], weights[u, 2], weights[u, 3] = _lagrange(u / MARGIN_STEP)
+    for i in numba.prange(tiles_h + 1):
+        ci = min(i // MARGIN_STEP, cells_h - 1)
+        wv = weights[i - ci * MARGIN_STEP]
+        column = np.empty((cells_w + 5, 2))  # every lattice column interpolated down to corner row i
+        for j in range(cells_w + 5):
+            for k in range(2):
+                column[j, k] = _column(lattice, ci, j - 1, wv, k)
+        for j in range(tiles_w + 1):
+            cj = min(j // MARGIN_STEP, cells_w - 1)
+            if slot[ci, cj] < 0:
+                wu = weights[j - cj * MARGIN_STEP]
+                for k in range(2):
+                    corners[i, j, k] = (wu[0] * column[cj + 1, k] + wu[1] * column[cj + 2, k]
+                                        + wu[2] * column[cj + 3, k] + wu[3] * column[cj + 4, k])
+            else:
+                corners[i, j, 0], corners[i, j, 1] = np.nan, np.nan
+
+
+def _corner_cells(slot: np.ndarray, tiles_h: int, tiles_w: int) -> np.ndarray:
+    """(tiles_h + 1, tiles_w + 1) the slot of the lattice cell each tile corner lies in (-1: none)."""
+    cells_h, cells_w = slot.shape
+    ci = np.minimum(np.arange(tiles_h + 1) // MARGIN_STEP, cells_h - 1)
+    cj = np.minimum(np.arange(tiles_w + 1) // MARGIN_STEP, cells_w - 1)
+    return slot[ci[:, None], cj[None, :]]
+
+
+@numba.njit(cache=True, parallel=True)
+def _affine_tile_bounds(canvas, bounds, valid):
+    """Ray boxes and masks of the tiles of an undistorted camera's canvas: its rays are affine in the
+    pixel, so a tile's box is spanned by its first and last pixel centres (the same values the per-pixel
+    rays take), into bounds (tiles_h, tiles_w, 4) and valid (tiles_h, tiles_w)."""
+    canvas_h, canvas_w = canvas.canvas_h, canvas.canvas_w
+    tiles_h, tiles_w = -(-canvas_h // TILE), -(-canvas_w // TILE)
+    for ti in numba.prange(tiles_h):
+        r0, r1 = ti * TILE, min((ti + 1) * TILE, canvas_h) - 1
+        y0 = (r0 - canvas.my + 0.5 - canvas.cy) / canvas.fy
+        y1 = (r1 - canvas.my + 0.5 - canvas.cy) / canvas.fy
+        for tj in range(tiles_w):
+            c0, c1 = tj * TILE, min((tj + 1) * TILE, canvas_w) - 1
+            bounds[ti, tj, 0] = (c0 - canvas.mx + 0.5 - canvas.cx) / canvas.fx
+            bounds[ti, tj, 1] = (c1 - canvas.mx + 0.5 - canvas.cx) / canvas.fx
+            bounds[ti, tj, 2], bounds[ti, tj, 3] = y0, y1
+            valid[ti, tj] = _canvas_bits(r1 - r0 + 1, c1 - c0 + 1)
+
+
+@numba.njit(cache=True, inline="always")
+def _canvas_bits(n_rows, n_cols):
+    """The mask of a tile's first n_rows x n_cols pixels."""
+    row = (np.uint64(1) << np.uint64(n_cols)) - np.uint64(1)
+    bits = np.uint64(0)
+    for a in range(n_rows):
+        bits |= row << np.uint64(a * TILE)
+    return bits
+
+
+@numba.njit(cache=True, parallel=True)
+def _canvas_tile_bounds(canvas, grid, corners, image_bounds, image_valid, aligned, bounds, valid):
+    """Ray boxes and masks of the tiles of a distorted camera's widened canvas. A tile wholly outside the
+    image takes its rays bilinearly from its four corners (_ray), so its box is theirs (all its pixels
+    have rays, or none); a tile wholly over the image of a canvas whose margins are whole tiles is the
+    image's tile; the others (the image's border) are found pixel by pixel. Into bounds (tiles_h,
+    tiles_w, 4) and valid (tiles_h, tiles_w)."""
+    canvas_h, canvas_w = canvas.canvas_h, canvas.canvas_w
+    tiles_h, tiles_w = -(-canvas_h // TILE), -(-canvas_w // TILE)
+    for ti in numba.prange(tiles_h):
+        for tj in range(tiles_w):
+            valid[ti, tj] = np.uint64(0)
+            r0, c0 = ti * TILE, tj * TILE
+            r1, c1 = min(r0 + TILE, canvas_h), min(c0 + TILE, canvas_w)
+            over = (r0 >= canvas.my and r1 <= canvas.my + canvas.height and c0 >= canvas.mx
+                    and c1 <= canvas.mx + canvas.width)
+            if aligned and over and r1 - r0 == TILE and c1 - c0 == TILE:
+                ii, jj = (r0 - canvas.my) // TILE, (c0 - canvas.mx) // TILE
+                for k in range(4):
+                    bounds[ti, tj, k] = image_bounds[ii, jj, k]
+                valid[ti, tj] = image_valid[ii, jj]
+                continue
+            x0, x1, y0, y1 = np.inf, -np.inf, np.inf, -np.inf
+            outside = (r1 <= canvas.my or r0 >= canvas.my + canvas.height or c1 <= canvas.mx
+                       or c0 >= canvas.mx + canvas.width)
+            if outside:
+                finite = True
+                for di in range(2):
+                    for dj in range(2):
+                        x, y = corners[ti + di, tj + dj, 0], corners[ti + di, tj + dj, 1]
+                        finite = finite and np.isfinite(x) and np.isfinite(y)
+                        x0, x1, y0, y1 = min(x0, x), max(x1, x), min(y0, y), max(y1, y)
+                if finite:
+                    valid[ti, tj] = _canvas_bits(r1 - r0, c1 - c0)
+                else:
+                    x0, x1, y0, y1 = np.inf, -np.inf, np.inf, -np.inf
+            else:
+                for r in range(r0, r1):
+                    for c in range(c0, c1):
+                        x, y = _ray(canvas, grid, corners, r, c)
+                        if np.isfinite(x) and np.isfinite(y):
+                            x0, x1, y0, y1 = min(x0, x), max(x1, x), min(y0, y), max(y1, y)
+                            valid[ti, tj] |= np.uint64(1) << np.uint64((r - r0) * TILE + c - c0)
+            bounds[ti, tj, 0], bounds[ti, tj, 1], bounds[ti, tj, 2], bounds[ti, tj, 3] = x0, x1, y0, y1

@@ -1,0 +1,194 @@
+"""The numba backend's per-camera ray tables (render.ray_tables): interpolated from an exact lattice, as
+exact as the float32 table of per-pixel solves they replace, and shared by cameras equal to the last bit."""
+
+import numpy as np
+import pytest
+
+from bimlabel_core.bim.ifc_model import read_models
+from bimlabel_core.cameras.camera_models import Camera, cam_from_img, pixel_grid_rays
+from bimlabel_core.render.base import Scene, canvas_margin_px, get_renderer
+from bimlabel_core.render.ray_tables import (
+    MARGIN_TOLERANCE,
+    TILE,
+    CameraTables,
+    image_rays,
+    margin_rays,
+)
+from bimlabel_core.synth.ifc_builder import ModelBuilder
+from bimlabel_core.synth.trajectory import look_at
+from tests.bimlabel_core.render.render_cases import CAMERAS
+
+W, H = 644, 484  # not whole tiles: the last tile row and column are partial
+
+LENSES = [
+    Camera("SIMPLE_RADIAL", W, H, np.array([520.0, 322.0, 242.0, -0.12])),
+    Camera("RADIAL", W, H, np.array([500.0, 320.0, 240.0, -0.1, 0.02])),
+    Camera("OPENCV", W, H, np.array([480.0, 482.0, 321.0, 243.0, -0.28, 0.06, 0.001, -0.0008])),
+    Camera("FULL_OPENCV", W, H, np.array([490.0, 488.0, 322.0, 241.0, -0.2, 0.05, 0.0008, 0.0006,
+                                          -0.01, 0.01, 0.002, 0.001])),
+    Camera("OPENCV_FISHEYE", W, H, np.array([300.0, 300.0, 322.0, 242.0, 0.05, -0.01, 0.002, -0.0004])),
+    Camera("OPENCV_FISHEYE", W, H, np.array([190.0, 190.0, 322.0, 242.0, 0.02, -0.01, 0.0, 0.0])),  # > 180 degrees
+    Camera("FOV", W, H, np.array([400.0, 400.0, 322.0, 242.0, 0.9])),
+    Camera("THIN_PRISM_FISHEYE", W, H, np.array([300.0, 300.0, 322.0, 242.0, 0.05, -0.01, 0.001, 0.0005,
+                                                 0.001, 0.0, 0.0005, -0.0005])),
+    Camera("DIVISION", W, H, np.array([500.0, 500.0, 322.0, 242.0, -0.1])),
+    Camera("EUCM", W, H, np.array([300.0, 300.0, 322.0, 242.0, 0.6, 1.1])),
+]
+
+
+@pytest.mark.parametrize("camera", LENSES, ids=lambda c: c.model)
+def test_image_rays_are_the_lens_models_to_the_float32_rounding(camera):
+    rays = image_rays(camera)
+    exact = pixel_grid_rays(camera, (0, 0), np.float64)
+    assert rays.grid.shape == (H, W, 2) and rays.grid.dtype == np.float32
+    np.testing.assert_array_equal(np.isfinite(rays.grid), np.isfinite(exact))
+    both = np.isfinite(exact)
+    error = np.abs(rays.grid[both].astype(np.float64) - exact[both])
+    rounding = np.abs(exact[both].astype(np.float32).astype(np.float64) - exact[both])
+    assert (error <= rounding + 2e-8 * np.maximum(1.0, np.abs(exact[both]))).all(), float(error.max())
+
+
+@pytest.mark.parametrize("camera", LENSES, ids=lambda c: c.model)
+def test_tile_tables_bound_every_pixels_ray_and_mark_the_pixels_that_have_one(camera):
+    for rays in (image_rays(camera), margin_rays(camera, canvas_margin_px(camera, 0.5), image_rays(camera))):
+        canvas = rays.canvas
+        rows = np.arange(canvas.canvas_h)
+        cols = np.arange(canvas.canvas_w)
+        xy = _canvas_rays(rays)
+        tiles_w = -(-canvas.canvas_w // TILE)
+        boxes = rays.tiles.nodes[:rays.tiles.valid.size].reshape(-1, tiles_w, 4)
+        ti, tj = rows[:, None] // TILE, cols[None, :] // TILE
+        bit = (rows[:, None] % TILE) * TILE + cols[None, :] % TILE
+        valid = (rays.tiles.valid[ti, tj] >> bit.astype(np.uint64)) & np.uint64(1)
+        finite = np.isfinite(xy).all(axis=2)
+        np.testing.assert_array_equal(valid.astype(bool), finite)
+        box = boxes[ti, tj]
+        x, y = xy[..., 0], xy[..., 1]
+        inside = (box[..., 0] <= x) & (x <= box[..., 1]) & (box[..., 2] <= y) & (y <= box[..., 3])
+        assert inside[finite].all()
+
+
+def _canvas_rays(rays) -> np.ndarray:
+    """Every canvas pixel's ray as the kernels read it: the image grid over the image, bilinear between
+    the tile corners outside it."""
+    canvas = rays.canvas
+    r = np.arange(canvas.canvas_h)[:, None]
+    c = np.arange(canvas.canvas_w)[None, :]
+    ir, ic = r - canvas.my, c - canvas.mx
+    i, j = r // TILE, c // TILE
+    a, b = ((r - i * TILE) / TILE)[..., None], ((c - j * TILE) / TILE)[..., None]
+    out = np.full((canvas.canvas_h, canvas.canvas_w, 2), np.nan)
+    if canvas.mx or canvas.my:
+        k = rays.corners
+        out = (1 - a) * ((1 - b) * k[i, j] + b * k[i, j + 1]) + a * ((1 - b) * k[i + 1, j] + b * k[i + 1, j + 1])
+    over = (0 <= ir) & (ir < canvas.height) & (0 <= ic) & (ic < canvas.width)
+    rr, cc = np.nonzero(over)
+    out[rr, cc] = rays.grid[ir[rr, 0], ic[0, cc]]
+    return out
+
+
+@pytest.mark.parametrize("camera", LENSES[:5], ids=lambda c: c.model)
+def test_tile_corners_outside_the_image_are_the_lens_models(camera):
+    rays = margin_rays(camera, canvas_margin_px(camera, 1.0), image_rays(camera))
+    canvas = rays.canvas
+    i = np.arange(rays.corners.shape[0]) * TILE - canvas.my + 0.5
+    j = np.arange(rays.corners.shape[1]) * TILE - canvas.mx + 0.5
+    uu, vv = np.meshgrid(j, i)
+    exact = cam_from_img(camera, np.stack([uu.ravel(), vv.ravel()], axis=1)).reshape(rays.corners.shape)
+    both = np.isfinite(exact).all(axis=2) & np.isfinite(rays.corners).all(axis=2)
+    assert both.mean() > 0.1
+    error = np.abs(rays.corners[both] - exact[both])
+    assert (error <= 2 * MARGIN_TOLERANCE * np.maximum(1.0, np.abs(exact[both]))).all()
+    # a corner without a ray here has none in the lens model, but for a cell deep in a region
+    # without rays (where the model may have an isolated ray the lattice never saw)
+    lost = np.isfinite(exact).all(axis=2) & ~np.isfinite(rays.corners).all(axis=2)
+    assert lost.mean() <= 0.001
+
+
+def test_cameras_equal_to_the_last_bit_share_one_set_up_and_others_do_not():
+    tables = CameraTables()
+    first = LENSES[2]
+    same = Camera(first.model, first.width, first.height, first.params.copy())  # another photo's camera
+    other = Camera(first.model, first.width, first.height, np.nextafter(first.params, np.inf))
+    assert tables.canvas(first, (0, 0)) is tables.canvas(same, (0, 0))
+    assert len(tables) == 1
+    assert tables.canvas(other, (0, 0)) is not tables.canvas(first, (0, 0)) and len(tables) == 2
+
+
+def test_full_silhouettes_of_distorted_cameras_agree_with_the_reference(tmp_path):
+    """Elements reaching far out of the frame: their full silhouettes count the canvas around the image."""
+    builder = ModelBuilder.new()
+    builder.box("IfcWall", "long wall", (-30.0, 0.0, 0.0), (60.0, 0.25, 3.0))
+    builder.box("IfcSlab", "slab", (-20.0, -12.0, -0.3), (40.0, 24.0, 0.3))
+    for k in range(5):
+        builder.box("IfcColumn", f"column {k}", (-4.0 + 2.0 * k, -3.0, 0.0), (0.3, 0.3, 4.0))
+    model = read_models([builder.write(tmp_path / "site.ifc")])
+    scene = Scene.from_model(model)
+    numba, reference = get_renderer("numba", scene), get_renderer("reference", scene)
+    for camera in CAMERAS[1:]:
+        for pose in (look_at([0.5, -7.0, 1.6], [0.0, 0.0, 1.4]), look_at([-6.0, -5.0, 2.5], [1.0, 0.0, 1.0])):
+            elements = list(range(model.num_elements))
+            a = numba.full_silhouette_px(camera, pose, elements)
+            b = reference.full_silhouette_px(camera, pose, elements)
+            assert sum(b.values()) > 1.5 * camera.width * camera.height  # well beyond the frame
+            for element in elements:
+                slack = 0.002 * b[element] + 2
+                if camera.model == "OPENCV":  # its rays reach past the canvas: every pixel counts
+                    assert abs(a[element] - b[element]) <= slack, (camera.model, element, a, b)
+                else:  # the tiles at the rim of the lens model's rays are left out (a known shortfall)
+                    assert -0.07 * b[element] - 2 <= a[element] - b[element] <= slack, (camera.model, element, a, b)
+
+
+def test_a_camera_per_photo_reuses_the_arrays_of_evicted_cameras_and_builds_the_same_tables():
+    from bimlabel_core.render.camera_cache import CAMERAS_KEPT
+
+    tables = CameraTables()
+    cameras = [Camera("OPENCV", 1280, 960, np.array([1000.0 + k, 1000.0, 640.0, 480.0, -0.05, 0.01, 0.0, 0.0]))
+               for k in range(CAMERAS_KEPT + 3)]
+    grids = []
+    for camera in cameras:
+        rays = tables.canvas(camera, (0, 0))
+        wide = tables.canvas(camera, canvas_margin_px(camera, 1.0))
+        fresh = image_rays(camera)
+        np.testing.assert_array_equal(rays.grid, fresh.grid)
+        np.testing.assert_array_equal(rays.tiles.nodes, fresh.tiles.nodes)
+        fresh_wide = margin_rays(camera, canvas_margin_px(camera, 1.0), fresh)
+        np.testing.assert_array_equal(wide.tiles.nodes, fresh_wide.tiles.nodes)
+        np.testing.assert_array_equal(wide.tiles.valid, fresh_wide.tiles.valid)
+        grids.append(id(rays.grid))
+        del rays, wide, fresh, fresh_wide
+    assert len(set(grids)) < len(grids)  # later cameras' grids are earlier cameras' memory
+
+
+def test_an_evicted_cameras_arrays_are_not_reused_while_a_render_still_holds_them():
+    from bimlabel_core.render.camera_cache import CAMERAS_KEPT
+
+    tables = CameraTables()
+    cameras = [Camera("OPENCV", 1280, 960, np.array([1000.0 + k, 1000.0, 640.0, 480.0, -0.05, 0.01, 0.0, 0.0]))
+               for k in range(2 * CAMERAS_KEPT + 2)]
+    held = tables.canvas(cameras[0], (0, 0))  # a photo still drawing with the first camera's tables
+    before = held.grid.copy()
+    for camera in cameras[1:]:
+        assert tables.canvas(camera, (0, 0)).grid is not held.grid
+    np.testing.assert_array_equal(held.grid, before)
+
+
+@pytest.mark.parametrize("margin_px", [(16, 8), (640, 480), (13, 5)])  # whole tiles (the image's tables reused), not
+def test_a_canvas_whose_margins_are_whole_tiles_reuses_the_images_tables_and_bounds_every_ray(margin_px):
+    camera = Camera("OPENCV", 640, 480, np.array([480.0, 482.0, 321.0, 243.0, -0.28, 0.06, 0.001, -0.0008]))
+    image = image_rays(camera)
+    rays = margin_rays(camera, margin_px, image)
+    xy = _canvas_rays(rays)
+    canvas = rays.canvas
+    tiles_w = -(-canvas.canvas_w // TILE)
+    boxes = rays.tiles.nodes[:rays.tiles.valid.size].reshape(-1, tiles_w, 4)
+    rows, cols = np.arange(canvas.canvas_h)[:, None], np.arange(canvas.canvas_w)[None, :]
+    bit = ((rows % TILE) * TILE + cols % TILE).astype(np.uint64)
+    valid = ((rays.tiles.valid[rows // TILE, cols // TILE] >> bit) & np.uint64(1)).astype(bool)
+    np.testing.assert_array_equal(valid, np.isfinite(xy).all(axis=2))
+    box = boxes[rows // TILE, cols // TILE]
+    inside = (box[..., 0] <= xy[..., 0]) & (xy[..., 0] <= box[..., 1]) & (box[..., 2] <= xy[..., 1]) & (
+        xy[..., 1] <= box[..., 3])
+    assert inside[valid].all()
+    whole = margin_px[0] % TILE == 0 and margin_px[1] % TILE == 0
+    assert (rays.tiles.deviation is image.tiles.deviation) == whole
