@@ -51,19 +51,6 @@ def coordinate_noise_m(vertices_m: npt.NDArray[np.floating]) -> float:
     return max(NOISE_FLOOR_M, NOISE_ULPS * largest * 2.0**-24)
 
 
-def face_inverse_distance(vertices_cam: npt.NDArray[np.float64],
-                          faces: npt.NDArray[np.integer]) -> npt.NDArray[np.float64]:
-    """(m,) 1 / h per face [1/m]: h the distance of the face's plane from the camera centre, so that a
-    normal offset `noise` of the plane moves its depth z along a ray by noise * z / h
-    (window_along_ray_m); inf for a plane through the centre or a degenerate face."""
-    a, b, c = (vertices_cam[faces[:, k]] for k in range(3))
-    normal = np.cross(b - a, c - a)
-    length = np.linalg.norm(normal, axis=1)
-    h = np.abs(np.einsum("ij,ij->i", normal, a))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(h > 0, length / h, np.inf)
-
-
 def window_cap_m(tie_tolerance_m: float, noise_m: float) -> float:
     """The widest tie window along a ray, metres: WINDOW_CAP times the larger of the two distances
     (so that coincident surfaces still tie with a tie tolerance of 0)."""
@@ -73,7 +60,8 @@ def window_cap_m(tie_tolerance_m: float, noise_m: float) -> float:
 def window_along_ray_m(z_m: npt.ArrayLike, inverse_distance: npt.ArrayLike, distance_m: float,
                        cap_m: float) -> npt.NDArray[np.float64]:
     """The depth window [m] along a ray within which a surface at depth z_m, on a face with
-    face_inverse_distance `inverse_distance`, lies within distance_m of another parallel one:
+    inverse distance `inverse_distance` (1 / h, h its plane's distance from the camera centre, per metre),
+    lies within distance_m of another parallel one:
     distance_m * z / h, at most cap_m (window_cap_m)."""
     with np.errstate(invalid="ignore"):
         window = distance_m * np.asarray(z_m, np.float64) * np.asarray(inverse_distance, np.float64)

@@ -3,22 +3,29 @@
 Vertices are uploaded once per scene relative to the scene's bounding-box centre (float32 keeps
 sub-millimetre steps there even in georeferenced coordinates); the pose comes as cam_from_local
 (rotation) and cam_t (translation), the tile as view_from_cam and clip_from_view (gl_layout frames).
-Integer attachments are cleared with the bits of -1.0f, so a negative face id means none.
+Attachments are cleared with -1.0f (integer ones with its bits), so a negative face id means none.
 
 Pass A (nearest): the depth test keeps the nearest fragment along every texel's ray; the depth is the
 view-frame z, linear (gl_FragDepth = z * depth_scale), so its resolution (2^-24 of the scene's extent)
-is the same near and far, unlike a perspective depth with a 0.1 mm near plane. It writes the
-camera-frame z (R32F) and the face (gl_PrimitiveID, R32I).
-Pass B (ties): only fragments within tie_m (camera z) of pass A's nearest survive; the depth test then
-keeps the best priority rank, and within a rank the nearest, through
-depth = (rank + 0.5 * (z - nearest) / window) / n_ranks. It writes the winning face (R32I), and into the
-near-tie image (R32I, atomic max of key_top - key) the best-priority element with a surface between
-tie_m / 3 and 3 tie_m behind the nearest: there the tie can turn between texels (surfaces about tie_m
-apart, or rays so oblique that camera z changes fast).
+is the same near and far, unlike a perspective depth with a 0.1 mm near plane. It writes (RGBA32F, one
+attachment: cheaper than two on llvmpipe) the face (gl_PrimitiveID; integers below 2^24 are exact as
+floats) and what passes B and C need of it: its camera-frame z, z / h (h the distance of the face's plane
+from the camera centre, from the face's unit normal, an attribute; at most ratio_cap, so that every
+window below reaches cap_m) and its element's copy group.
+Pass B (ties): the tie rule of depth_ties. Only fragments within their window (camera z) of pass A's
+nearest survive: min(cap_m, distance * z / h) of pass A's face (depth_ties.window_along_ray_m), the
+distance being tie_m when the fragment's element is in the copy group of pass A's element (the same
+element included), else the coordinate noise; widened by `slack`, the float32 error of the two depths,
+so that a true tie is never dropped (a surface taken in error shows as a second element, and the exact
+pass decides). The depth test then keeps the best priority rank, and within a rank the
+nearest, through depth = (rank + 0.5 * (z - nearest) / window) / n_ranks. It writes the winning face
+(R32I), and into the near-tie image (R32I, atomic max of key_top - key) the best-priority element with
+a surface between a third of its window and three windows behind the nearest: there the tie can turn
+between texels (surfaces about a window apart, or rays so oblique that camera z changes fast).
 Pass C (thin edges): the edges of faces whose smallest altitude is under thin_texels, as lines, where
-they lie more than tie_m / 2 in front of pass A's surface: a face thinner than a texel (a box's side
-seen edge-on, a thin mullion) then shows in the texels along it even when it covers no texel centre
-(R32I).
+they lie in front of pass A's surface by more than half their window (as in pass B) and the slack: a face
+thinner than a texel (a box's side seen edge-on, a thin mullion, the rim of a plate on a wall) then shows
+in the texels along it even when it covers no texel centre (R32I).
 Silhouette: one draw per element, no depth test; every fragment swaps the draw's mark into a per-texel
 stamp image and counts the texel for the element the first time the draw touches it, so faces of one
 element that overlap count once (a memory barrier separates the draws).
@@ -36,20 +43,26 @@ import numpy as np
 _VERTEX = """
 #version 430
 in vec3 in_position;  // world minus the scene centre, metres
+in vec3 in_normal;    // unit normal of the face, world frame (0: degenerate face)
 in int in_rank;       // priority rank of the face's element
 in int in_key;        // the element's place in (priority, element index) order
+in int in_group;      // the element's copy group
 uniform mat3 cam_from_local;
 uniform vec3 cam_t;
 uniform mat3 view_from_cam;
 uniform mat4 clip_from_view;
 out float z_cam;
+flat out float plane_m;  // distance of the face's plane from the camera centre
 flat out int rank;
 flat out int key;
+flat out int group;
 void main() {
     vec3 p_cam = cam_from_local * in_position + cam_t;
     z_cam = p_cam.z;
+    plane_m = abs(dot(cam_from_local * in_normal, p_cam));
     rank = in_rank;
     key = in_key;
+    group = in_group;
     gl_Position = clip_from_view * vec4(view_from_cam * p_cam, 1.0);
 }
 """
@@ -57,12 +70,14 @@ void main() {
 _NEAREST = """
 #version 430
 in float z_cam;
+flat in float plane_m;
+flat in int group;
 uniform float depth_scale;  // 1 / (a distance beyond the farthest scene point), 1/m
-layout(location = 0) out float out_z_cam;
-layout(location = 1) out int out_face;
+uniform float ratio_cap;  // the largest z / h kept: every window is capped before it
+layout(location = 0) out vec4 out_nearest;  // face, z, z / h, copy group
 void main() {
-    out_z_cam = z_cam;
-    out_face = gl_PrimitiveID;
+    float ratio = z_cam < ratio_cap * plane_m ? z_cam / plane_m : ratio_cap;  // a normal distance to camera z
+    out_nearest = vec4(float(gl_PrimitiveID), z_cam, ratio, float(group));
     gl_FragDepth = depth_scale / gl_FragCoord.w;  // 1 / w_clip is the view-frame z
 }
 """
@@ -72,24 +87,29 @@ _TIES = """
 in float z_cam;
 flat in int rank;
 flat in int key;
-uniform sampler2D nearest_z_cam;
+flat in int group;
+uniform sampler2D pass_a;  // face, z, z / h, copy group of the nearest surface
 uniform float tie_m;
+uniform float noise_m;
+uniform float cap_m;
+uniform float z_noise_m;  // float32 error of a vertex's camera z: 4 ulp of the scene's reach from the camera
 uniform float n_ranks;
 uniform int key_top;
 layout(binding = 2, r32i) uniform coherent iimage2D near_tie;
 layout(location = 0) out int out_face;
 void main() {
     ivec2 texel = ivec2(gl_FragCoord.xy);
-    float nearest = texelFetch(nearest_z_cam, texel, 0).r;
-    float slack = 1e-6 * abs(nearest);  // float32: the nearest fragment itself passes
-    float behind = z_cam - nearest;
-    if (behind > tie_m / 3.0 + slack && behind < 3.0 * tie_m + slack) {
+    vec4 a = texelFetch(pass_a, texel, 0);
+    float slack = 1e-6 * abs(a.y) + z_noise_m;  // float32: the nearest fragment itself passes
+    float window = min(cap_m, (float(group) == a.w ? tie_m : noise_m) * a.z);  // a copy (itself too) or not
+    float behind = z_cam - a.y;
+    if (behind > window / 3.0 && behind < 3.0 * window + slack) {
         imageAtomicMax(near_tie, texel, key_top - key);  // the best such element: the tie may turn to it
     }
-    float window = tie_m + slack;
+    window += slack;
     if (behind > window) discard;
     out_face = gl_PrimitiveID;
-    gl_FragDepth = (float(rank) + 0.5 * clamp((z_cam - nearest) / window, 0.0, 1.0)) / n_ranks;
+    gl_FragDepth = (float(rank) + 0.5 * clamp(behind / window, 0.0, 1.0)) / n_ranks;
 }
 """
 
@@ -98,7 +118,9 @@ _THIN_EDGES = """
 layout(triangles) in;
 layout(line_strip, max_vertices = 4) out;
 in float z_cam[];
+flat in int group[];
 out float z_edge;
+flat out int edge_group;
 uniform vec2 tile_size;
 uniform float thin_texels;
 void main() {
@@ -117,6 +139,7 @@ void main() {
     for (int k = 0; k < 4; k++) {
         gl_Position = gl_in[k % 3].gl_Position;
         z_edge = z_cam[k % 3];
+        edge_group = group[k % 3];
         gl_PrimitiveID = gl_PrimitiveIDIn;
         EmitVertex();
     }
@@ -127,15 +150,18 @@ void main() {
 _EDGES = """
 #version 430
 in float z_edge;
-uniform sampler2D nearest_z_cam;
-uniform isampler2D nearest_face;
+flat in int edge_group;
+uniform sampler2D pass_a;
 uniform float tie_m;
+uniform float noise_m;
+uniform float cap_m;
+uniform float z_noise_m;
 layout(location = 0) out int out_face;
 void main() {
-    ivec2 texel = ivec2(gl_FragCoord.xy);
-    if (texelFetch(nearest_face, texel, 0).r >= 0) {
-        float nearest = texelFetch(nearest_z_cam, texel, 0).r;
-        if (z_edge >= nearest - 0.5 * tie_m - 1e-6 * nearest) discard;  // on or behind the visible surface
+    vec4 a = texelFetch(pass_a, ivec2(gl_FragCoord.xy), 0);
+    if (a.x >= 0.0) {
+        float window = min(cap_m, (float(edge_group) == a.w ? tie_m : noise_m) * a.z);
+        if (z_edge >= a.y - 0.5 * window - 1e-6 * a.y - z_noise_m) discard;  // on or behind the visible surface
     }
     out_face = gl_PrimitiveID;
 }

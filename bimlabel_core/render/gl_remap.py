@@ -1,16 +1,18 @@
 """From rasterised texels to pixels: every pixel's element and depth along its own ray.
 
-A tile of the `opengl` backend holds four face buffers (gl_programs, TileBuffers): the nearest face of every
-texel (pass A), the face that wins it under the tie rule (pass B), the edges of thin faces in front (pass C)
-and an element that may take the tie a texel away (near ties). A pixel samples the tile along its true
-ray (gl_layout has the coordinates). Where the texels of its window (the 2 x 2 around the ray; the
-pixel's own texel when every pixel ray is a texel centre) show one element in passes A and B and no
-other element in C or the near ties, and a face of that element seen around the ray contains it, that
-is the answer, with the depth on the pixel's ray. Elsewhere (element edges, faces thinner than a texel,
-which a pinhole raster may not sample at all, ties that turn) the pixel is resolved exactly against
-every face of every element seen in the four buffers one texel around the window, with the reference
-backend's tie rule: the best priority among the elements hit within tie_m of the nearest hit, then the
-nearest. Only an element that shows in none of those texels can be missed.
+A tile of the `opengl` backend holds four face buffers (gl_programs, TileBuffers): the nearest face of
+every texel (pass A), the face that wins it under the tie rule (pass B), the edges of thin faces in
+front (pass C) and an element that may take the tie a texel away (near ties). A pixel samples the tile
+along its true ray (gl_layout has the coordinates). Where the texels of its window (the 2 x 2 around the
+ray; the pixel's own texel when every pixel ray is a texel centre) show one element in passes A and B
+and no other element in C or the near ties, and a face of that element seen around the ray contains it,
+that is the answer, with the depth on the pixel's ray. Elsewhere (element edges, faces thinner than a
+texel, which a pinhole raster may not sample at all, ties that turn) the pixel is resolved exactly
+against every face of every element seen in the four buffers one texel around the window, with the tie
+rule of depth_ties (as the reference backend applies it): among the copies of the nearest hit's element
+hit within tie_m of it, and the other elements hit within the coordinate noise of it (both along the
+normal of the nearest hit's face), the best priority, then the nearest. Only an element that shows in
+none of those texels can be missed.
 
 The ray-face test is the numba backend's (numba_zbuffer._setup_triangles once per photo, cone_depth): the ray
 (x, y, 1) is inside a face when its three edge functions are >= 0, the camera-frame depth is
@@ -29,6 +31,7 @@ import numba
 import numpy as np
 import numpy.typing as npt
 
+from bimlabel_core.render.depth_ties import WINDOW_CAP
 from bimlabel_core.render.numba_zbuffer import cone_depth
 
 BLOCK = 8
@@ -72,7 +75,7 @@ class RayFaces(NamedTuple):
     """The photo's faces as the ray test reads them, in its camera frame."""
 
     tri: npt.NDArray[np.float64]
-    """(m, 11) float64 edge functions, det and nearest z per face (numba_zbuffer._setup_triangles)."""
+    """(m, 12) float64 edge functions, det, nearest z and 1/h per face (numba_zbuffer._setup_triangles)."""
     bbox: npt.NDArray[np.float64]
     """(m, 4) float64 normalised-plane box (xmin, xmax, ymin, ymax) of each face's part in front."""
     blocks: npt.NDArray[np.float64]
@@ -80,7 +83,7 @@ class RayFaces(NamedTuple):
 
 
 class ElementTies(NamedTuple):
-    """Each element's faces, and the reference backend's tie rule between elements."""
+    """Each element's faces, and the tie rule between elements (depth_ties)."""
 
     first_face: npt.NDArray[np.int64]
     """(n_elements,) int64 first face of each element."""
@@ -90,8 +93,12 @@ class ElementTies(NamedTuple):
     """(m,) int32 element of every face."""
     priority: npt.NDArray[np.int32]
     """(n_elements,) int32 tie rank per element, lower wins."""
+    group: npt.NDArray[np.int32]
+    """(n_elements,) int32 copy group per element (depth_ties.copy_groups)."""
     tie_m: float
-    """Tie tolerance, metres of camera z."""
+    """Tie tolerance between copies, metres of camera z."""
+    noise_m: float
+    """Coordinate noise, metres (depth_ties.coordinate_noise_m): the tie distance of other surfaces."""
     near: float
     """Nearest camera z drawn, metres."""
 
@@ -140,25 +147,30 @@ def _element(face, face_element):
 
 @numba.njit(cache=True)
 def _nearest_hit(faces, first, end, x, y, near):
-    """Nearest hit depth [m] of the ray (x, y, 1) on the RayFaces [first, end) (inf: none)."""
+    """(depth [m], face) of the nearest hit of the ray (x, y, 1) on the RayFaces [first, end) (inf, -1:
+    none)."""
     tri, bbox, blocks = faces
-    nearest = np.inf
+    nearest, nearest_face = np.inf, -1
     for b in range(first // BLOCK, -(-end // BLOCK)):
         if _in_box(blocks, b, x, y):
             for f in range(max(first, b * BLOCK), min(end, (b + 1) * BLOCK)):
-                nearest = min(nearest, _hit(tri, bbox, f, x, y, near))
-    return nearest
+                z = _hit(tri, bbox, f, x, y, near)
+                if z < nearest:
+                    nearest, nearest_face = z, f
+    return nearest, nearest_face
 
 
 @numba.njit(cache=True)
 def _resolve_exactly(x, y, buffers, window, faces, elements, seen, seen_z):
     """(element, z) of the ray (x, y, 1) among all faces of the elements seen in the texels
-    window = (jlo, jhi, ilo, ihi), [jlo, jhi) x [ilo, ihi), of the four TileBuffers: the best priority
-    among the elements whose nearest hit is within tie_m of the nearest of all, then the nearest.
-    seen, seen_z: scratch (>= 4 * texels)."""
+    window = (jlo, jhi, ilo, ihi), [jlo, jhi) x [ilo, ihi), of the four TileBuffers, by depth_ties' rule:
+    with z0 the nearest hit of all, on face f0 of element e0, the best priority among the elements whose
+    nearest hit is within z0 + min(cap, distance * z0 / h0) (depth_ties.window_along_ray_m, h0 the
+    distance of f0's plane from the camera centre), the distance being tie_m for the copies of e0 (one copy
+    group) and noise_m for the others; then the nearest. seen, seen_z: scratch (>= 4 * texels)."""
     jlo, jhi, ilo, ihi = window
     nearest, ties, edges, near_ties = buffers
-    first_face, end_face, face_element, priority, tie_m, near = elements
+    first_face, end_face, face_element, priority, group, tie_m, noise_m, near = elements
     n_seen = 0
     for jj in range(jlo, jhi):
         for ii in range(ilo, ihi):
@@ -174,17 +186,23 @@ def _resolve_exactly(x, y, buffers, window, faces, elements, seen, seen_z):
                 if new:
                     seen[n_seen] = e
                     n_seen += 1
-    nearest = np.inf
+    nearest, nearest_face = np.inf, -1
     winner, winner_z = -1, np.inf
     for k in range(n_seen):  # each element's nearest hit
         e = seen[k]
-        seen_z[k] = _nearest_hit(faces, first_face[e], end_face[e], x, y, near)
-        nearest = min(nearest, seen_z[k])
+        seen_z[k], f = _nearest_hit(faces, first_face[e], end_face[e], x, y, near)
+        if seen_z[k] < nearest:
+            nearest, nearest_face = seen_z[k], f
     if nearest == np.inf:
         return winner, winner_z
+    nearest_group = group[face_element[nearest_face]]
+    cap = WINDOW_CAP * max(tie_m, noise_m)  # depth_ties.window_cap_m
+    along_ray = nearest * faces.tri[nearest_face, 11]  # z0 / h0
     for k in range(n_seen):
         e, z = seen[k], seen_z[k]
-        if z <= nearest + tie_m and (winner < 0 or priority[e] < priority[winner] or (
+        window = (tie_m if group[e] == nearest_group else noise_m) * along_ray
+        window = window if window < cap else cap  # inf and NaN too
+        if z <= nearest + window and (winner < 0 or priority[e] < priority[winner] or (
                 priority[e] == priority[winner] and z < winner_z)):
             winner, winner_z = e, z
     return winner, winner_z

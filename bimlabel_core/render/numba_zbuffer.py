@@ -222,7 +222,7 @@ def _drop_back_faces(v, faces, cull, bbox):
 @two_way_kernel(cache=True)
 def _setup_triangles(v, faces, near):
     """Per face: oriented edge-cone normals c0, c1, c2, det, the nearest z in front of the camera and
-    1 / h, h the distance of its plane from the camera centre (depth_ties.face_inverse_distance)
+    1 / h, h the distance of its plane from the camera centre (depth_ties.window_along_ray_m)
     (12 floats), and the normalised-plane bounding box of the part in front of z = near
     (xmin = inf when nothing is)."""
     m = faces.shape[0]

@@ -1,15 +1,19 @@
 """The `opengl` backend: rasterise undistorted pinhole tiles with OpenGL, then resolve every pixel on its ray.
 
-Per scene (constructor): the shader programs and one vertex buffer in the process's shared standalone EGL
-context (moderngl; Mesa llvmpipe on a CPU, the vendor driver on a GPU), owned by the renderer. Per camera
-(kept by the renderer): the pixel rays of its lens model, the pinhole tiles that cover them (gl_layout:
-texel for pixel for an undistorted camera, else `supersample` texels per spacing of the densest pixels,
-cube faces for wide fisheye lenses) and which pixel each tile resolves. Per photo and tile: pass A
-(nearest face), pass B (the tie rule), for a distorted camera pass C (the edges of faces thinner than a
-few texels), read back; then every pixel is resolved on its true ray from the texels around it, exactly
-where they are mixed (gl_remap). Lens distortion, triangles crossing the camera plane (GL clips them at
-NEAR_M, the exact test rejects hits nearer) and ties so follow the reference backend up to features that
-fall between texels.
+Per scene (constructor): the shader programs and the vertex buffers (one per attribute) in the process's
+shared standalone EGL context (moderngl; Mesa llvmpipe on a CPU, the vendor driver on a GPU), owned by
+the renderer. Per camera (kept by the renderer): the pixel rays of its lens model, the pinhole tiles
+that cover them (gl_layout: texel for pixel for an undistorted camera, else `supersample` texels per
+spacing of the densest pixels, cube faces for wide fisheye lenses) and which pixel each tile resolves.
+Per photo and tile: pass A (nearest face), pass B (the tie rule), for a distorted camera pass C (the
+edges of faces thinner than a few texels), read back; then every pixel is resolved on its true ray from
+the texels around it, exactly where they are mixed (gl_remap). Passes B and C follow depth_ties' rule:
+copies tie within tie_tolerance_m, other surfaces only within the coordinate noise, both distances along
+pass A's face's normal taken along the ray (z / h, from the distance of its plane from the camera
+centre: a unit normal per face in the vertex buffer), in float32 with a slack that keeps every true tie
+(what else the slack lets in shows as a second element, and the exact pass decides). Lens distortion,
+triangles crossing the camera plane (GL clips them at NEAR_M, the exact test rejects hits nearer) and
+ties so follow the reference backend up to features that fall between texels.
 
 full_silhouette_px: for an undistorted camera every element is drawn into the canvas tiles and counts the
 texels it covers once (gl_programs); for a distorted camera, whose canvas pixels are not a texel grid,
@@ -36,6 +40,7 @@ from bimlabel_core.render.base import (
     visible_counts,
 )
 from bimlabel_core.render.camera_cache import CameraCache
+from bimlabel_core.render.depth_ties import window_cap_m
 from bimlabel_core.render.gl_layout import VIEW_FROM_CAM, RenderLayout, Tile, canvas_tiles, render_layout
 from bimlabel_core.render.gl_programs import (
     clip_from_view,
@@ -64,6 +69,7 @@ VIEW_COST_TEXELS_PER_FACE = 8.0
 and triangle set-up against fragments, on llvmpipe): a wide lens takes a cube only when that
 saves more."""
 _MAX_RANKS = 1 << 22  # pass B encodes rank / n_ranks in a float depth
+_MAX_EXACT_FLOAT = 1 << 24  # pass A stores face and copy group as float32, exact below this
 KEY_TOP = (1 << 30) - 1  # near-tie image: KEY_TOP - key, so an atomic max keeps the best key above the clear value
 
 
@@ -107,14 +113,21 @@ class OpenGLRenderer:
         self.priority = np.ascontiguousarray(scene.priorities(), np.int32)
         self.ranges = scene.element_ranges()
         first_face, end_face = _element_spans(self.ranges, len(self.priority))
-        self.element_ties = ElementTies(first_face, end_face, self.face_element, self.priority,
-                                        float(scene.tie_tolerance_m), NEAR_M)
+        group = scene.groups()
+        self.element_ties = ElementTies(first_face, end_face, self.face_element, self.priority, group,
+                                        float(scene.tie_tolerance_m), float(scene.coordinate_noise_m), NEAR_M)
         rank_of_face, key_of_element, self.key_face = _tie_tables(self.priority, self.face_element, self.ranges)
         self.n_ranks = int(rank_of_face.max()) + 1 if len(rank_of_face) else 1
         if self.n_ranks > _MAX_RANKS:
             raise ValueError(f"opengl renderer: {self.n_ranks} distinct priorities, at most {_MAX_RANKS}")
+        if max(len(self.faces), len(group)) > _MAX_EXACT_FLOAT:
+            raise ValueError(f"opengl renderer: {len(self.faces)} faces of {len(group)} elements, at most "
+                             f"{_MAX_EXACT_FLOAT} of each (pass A stores face and copy group as float32)")
         lo, hi = (self.vertices.min(axis=0), self.vertices.max(axis=0)) if len(self.vertices) else (np.zeros(3),) * 2
         self.centre_m = (lo + hi) / 2
+        self.reach_m = float(np.linalg.norm(self.vertices - self.centre_m, axis=1).max()) if len(self.vertices) else 0.0
+        """Distance of the farthest vertex from centre_m [m] (the float32 rounding of the uploaded vertices)."""
+        self._z_noise_m = 0.0
         self.corners_m = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         self.ctx = shared_context()
         self._gl = _GLObjects()
@@ -123,15 +136,19 @@ class OpenGLRenderer:
             limits = self.ctx.info
             self.max_tile = int(min(max_tile_px, limits["GL_MAX_TEXTURE_SIZE"], limits["GL_MAX_RENDERBUFFER_SIZE"],
                                     *limits["GL_MAX_VIEWPORT_DIMS"]))
-            # de-indexed: three corners per face, so gl_PrimitiveID is the face and the rank is per face
-            data = np.empty(3 * len(self.faces), [("position", np.float32, 3), ("rank", np.int32), ("key", np.int32)])
-            data["position"] = self.vertices[self.faces.reshape(-1)] - self.centre_m
-            data["rank"] = np.repeat(rank_of_face, 3)
-            data["key"] = np.repeat(key_of_element[self.face_element], 3)
+            # de-indexed: three corners per face, so gl_PrimitiveID is the face and the rank is per face;
+            # one buffer per attribute, so that each pass fetches only the attributes it reads
+            attributes = {"in_position": (self.vertices[self.faces.reshape(-1)] - self.centre_m, "3f4"),
+                          "in_normal": (np.repeat(_unit_normals(self.vertices, self.faces), 3, axis=0), "3f4"),
+                          "in_rank": (np.repeat(rank_of_face, 3), "1i4"),
+                          "in_key": (np.repeat(key_of_element[self.face_element], 3), "1i4"),
+                          "in_group": (np.repeat(group[self.face_element], 3), "1i4")}
             self.programs = compile_programs(self.ctx)
             self._gl.add(*self.programs.values())
-            self._vbo = self._gl.add(self.ctx.buffer(data.tobytes() if len(data) else bytes(16)))
-            self._vaos = {name: self._gl.add(self.ctx.vertex_array(program, [_attributes(program, self._vbo)]))
+            self._set_tie_rule(float(scene.tie_tolerance_m), float(scene.coordinate_noise_m))
+            self._vbos = {name: (self._gl.add(self.ctx.buffer(_attribute_bytes(values, fmt))), fmt)
+                          for name, (values, fmt) in attributes.items()}
+            self._vaos = {name: self._gl.add(self.ctx.vertex_array(program, _attributes(program, self._vbos)))
                           for name, program in self.programs.items()}
         self._layouts = CameraCache()
         self._canvases = CameraCache()
@@ -139,6 +156,15 @@ class OpenGLRenderer:
         self._stamp = None
         self._mark = 0
         self._numba = None
+
+    def _set_tie_rule(self, tie_m: float, noise_m: float) -> None:
+        """The uniforms of depth_ties' rule that stay for the scene (in ctx, current)."""
+        cap_m = window_cap_m(tie_m, noise_m)
+        self.programs["nearest"]["ratio_cap"].value = cap_m / min(d for d in (tie_m, noise_m, cap_m) if d > 0)
+        for name in ("ties", "edges"):
+            program = self.programs[name]
+            program["tie_m"].value, program["noise_m"].value, program["cap_m"].value = tie_m, noise_m, cap_m
+        self.programs["ties"]["n_ranks"].value, self.programs["ties"]["key_top"].value = float(self.n_ranks), KEY_TOP
 
     def close(self) -> None:
         """Release the GL objects now (else when the renderer is collected); unusable afterwards."""
@@ -175,6 +201,9 @@ class OpenGLRenderer:
             program["cam_from_local"].write(rotation.T.astype(np.float32).tobytes())  # GLSL reads column-major
             program["cam_t"].write((rotation @ self.centre_m + translation).astype(np.float32).tobytes())
         self.programs["nearest"]["depth_scale"].value = 1.0 / (1.01 * far_m + 1.0)
+        # float32 camera z of a vertex: rounding of the rotated position and of cam_t, a few ulps of each
+        reach_m = self.reach_m + float(np.linalg.norm(rotation @ self.centre_m + translation))
+        self._z_noise_m = 4.0 * 2.0**-24 * reach_m
         return self.vertices @ rotation.T + translation, 2.0 * far_m + 2.0
 
     def _set_tile(self, names, tile: Tile, far_m: float) -> None:
@@ -184,30 +213,30 @@ class OpenGLRenderer:
             self.programs[name]["clip_from_view"].write(projection.tobytes())
 
     def _render_targets(self, width: int, height: int):
-        """Framebuffers of passes A (z, face; depth), B (face; depth), C (face) and of the near-tie image,
-        at least width x height; pass A's two textures and the near-tie image."""
+        """Framebuffers of passes A (face, z, window, group; depth), B (face; depth), C (face) and of the
+        near-tie image, at least width x height; pass A's texture and the near-tie image."""
         if self._targets is None or self._targets[0] < width or self._targets[1] < height:
             old = self._targets
             if old is not None:
                 self._gl.drop(list(old[2]))
             size = (max(width, old[0] if old else 0), max(height, old[1] if old else 0))
             ctx, nearest = self.ctx, self._moderngl.NEAREST
-            z, face_a, face_b, face_c, near_tie = (ctx.texture(size, 1, dtype=d)
-                                                   for d in ("f4", "i4", "i4", "i4", "i4"))
-            for texture in (z, face_a, face_b, face_c, near_tie):
+            pass_a, face_b, face_c, near_tie = (ctx.texture(size, c, dtype=d)
+                                                for c, d in ((4, "f4"), (1, "i4"), (1, "i4"), (1, "i4")))
+            for texture in (pass_a, face_b, face_c, near_tie):
                 texture.filter = (nearest, nearest)  # an integer texture is incomplete with linear filtering
             depth_a, depth_b = ctx.depth_texture(size), ctx.depth_texture(size)
-            fbo_a, fbo_b, fbo_c, fbo_d = (ctx.framebuffer([z, face_a], depth_a), ctx.framebuffer([face_b], depth_b),
+            fbo_a, fbo_b, fbo_c, fbo_d = (ctx.framebuffer([pass_a], depth_a), ctx.framebuffer([face_b], depth_b),
                                           ctx.framebuffer([face_c]), ctx.framebuffer([near_tie]))
-            objects = self._gl.add(z, face_a, face_b, face_c, near_tie, depth_a, depth_b, fbo_a, fbo_b, fbo_c, fbo_d)
-            self._targets = (size[0], size[1], objects, fbo_a, fbo_b, fbo_c, fbo_d, z, face_a, near_tie)
+            objects = self._gl.add(pass_a, face_b, face_c, near_tie, depth_a, depth_b, fbo_a, fbo_b, fbo_c, fbo_d)
+            self._targets = (size[0], size[1], objects, fbo_a, fbo_b, fbo_c, fbo_d, pass_a, near_tie)
         return self._targets[3:]
 
     def _draw_tile(self, tile: Tile, far_m: float, edges: bool) -> TileBuffers:
         """The tile's face buffers: pass A, pass B, pass C and pass B's near ties; without edges (texel
         centres on the pixel rays) B stands in for the last two."""
         mgl, ctx = self._moderngl, self.ctx
-        fbo_a, fbo_b, fbo_c, fbo_d, z_texture, face_a_texture, near_tie = self._render_targets(tile.width, tile.height)
+        fbo_a, fbo_b, fbo_c, fbo_d, pass_a, near_tie = self._render_targets(tile.width, tile.height)
         viewport = (0, 0, tile.width, tile.height)
         self._set_tile(("nearest", "ties", "edges"), tile, far_m)
         ctx.enable(mgl.DEPTH_TEST)
@@ -222,13 +251,10 @@ class OpenGLRenderer:
         fbo_b.use()
         fbo_b.viewport = viewport
         fbo_b.clear(-1.0, -1.0, -1.0, -1.0, depth=1.0, viewport=viewport)
-        z_texture.use(0)
-        face_a_texture.use(1)
+        pass_a.use(0)
         ties = self.programs["ties"]
-        ties["nearest_z_cam"].value = 0
-        ties["tie_m"].value = float(self.scene.tie_tolerance_m)
-        ties["n_ranks"].value = float(self.n_ranks)
-        ties["key_top"].value = KEY_TOP
+        ties["pass_a"].value = 0
+        ties["z_noise_m"].value = self._z_noise_m
         self._vaos["ties"].render(mgl.TRIANGLES)
         if edges:
             fbo_c.use()
@@ -236,13 +262,14 @@ class OpenGLRenderer:
             fbo_c.clear(-1.0, -1.0, -1.0, -1.0, viewport=viewport)
             ctx.disable(mgl.DEPTH_TEST)
             program = self.programs["edges"]
-            program["nearest_z_cam"].value, program["nearest_face"].value = 0, 1
-            program["tie_m"].value = float(self.scene.tie_tolerance_m)
+            program["pass_a"].value = 0
+            program["z_noise_m"].value = self._z_noise_m
             program["tile_size"].value = (float(tile.width), float(tile.height))
             program["thin_texels"].value = THIN_TEXELS
             self._vaos["edges"].render(mgl.TRIANGLES)
-        face_a, face_b = (np.empty((tile.height, tile.width), np.int32) for _ in range(2))
-        fbo_a.read_into(face_a, viewport=viewport, components=1, attachment=1, dtype="i4")
+        face_a, face_b = np.empty((tile.height, tile.width), np.float32), np.empty((tile.height, tile.width), np.int32)
+        fbo_a.read_into(face_a, viewport=viewport, components=1, attachment=0, dtype="f4")
+        face_a = face_a.astype(np.int32)  # exact: faces are fewer than 2^24 (the constructor checks)
         fbo_b.read_into(face_b, viewport=viewport, components=1, attachment=0, dtype="i4")
         if not edges:  # texel centres are the pixel rays: pass B decided the tie on them already
             return TileBuffers(face_a, face_b, face_b, face_b)
@@ -371,10 +398,22 @@ def _tie_tables(priority: np.ndarray, face_element: np.ndarray, ranges: dict) ->
     return rank_of_face, key_of_element, first
 
 
-def _attributes(program, vbo) -> tuple:
-    """The vertex buffer's layout for `program`: position, rank, key (those the program reads)."""
-    layout, names = ["3f4"], ["in_position"]
-    for name in ("in_rank", "in_key"):
-        layout.append("1i4" if name in program else "4x")
-        names += [name] if name in program else []
-    return vbo, " ".join(layout), *names
+def _attributes(program, vbos: dict) -> list[tuple]:
+    """The vertex buffers `program` reads (vertex_array content): (buffer, format, attribute name)."""
+    return [(buffer, fmt, name) for name, (buffer, fmt) in vbos.items() if name in program]
+
+
+def _attribute_bytes(values: np.ndarray, fmt: str) -> bytes:
+    """One attribute of every vertex, as its buffer holds it (fmt "3f4" or "1i4"); 16 bytes for none."""
+    dtype = np.float32 if fmt.endswith("f4") else np.int32
+    return np.ascontiguousarray(values, dtype).tobytes() if len(values) else bytes(16)
+
+
+def _unit_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m, 3) float32 unit normal of every face, world frame; 0 for a degenerate face (its tie windows
+    are then the cap, as for a plane through the camera centre)."""
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    normal = np.cross(b - a, c - a)
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(length > 0, normal / length, 0.0).astype(np.float32)

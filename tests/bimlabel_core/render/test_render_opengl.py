@@ -12,7 +12,7 @@ import pytest
 
 from bimlabel_core.bim.ifc_model import read_models
 from bimlabel_core.cameras.camera_models import Camera, pixel_grid_rays
-from bimlabel_core.render.base import Scene, camera_tables_for, get_renderer
+from bimlabel_core.render.base import Scene, camera_tables_for, file_priority, get_renderer
 from bimlabel_core.render.gl_layout import render_layout
 from bimlabel_core.synth.ifc_builder import ModelBuilder
 from bimlabel_core.synth.trajectory import look_at
@@ -103,6 +103,82 @@ def test_coincident_walls_go_to_the_lower_priority_as_in_the_reference(opengl, t
         assert a.visible_px[names.index(prefer)] > 5_000 and other not in a.visible_px, camera.model
 
 
+def plated_wall(tmp_path, copy_offset_m: float | None = None):
+    """A wall 0.25 m thick with a 1 mm plate (as Tekla's PL1*250) and a 0.2 mm layer (a damp-proof course)
+    on its face toward y < 0; with copy_offset_m, a copy of the wall in a second file moved that far
+    along +y (away from the plate): a copy by depth_ties' box rule, not a coincident surface."""
+    builder = ModelBuilder.new()
+    builder.box("IfcWall", "wall", (-3.0, 0.0, 0.0), (6.0, 0.25, 3.0))
+    builder.box("IfcPlate", "plate", (-1.55, -0.001, 0.62), (1.1, 0.001, 0.9))
+    builder.box("IfcCovering", "layer", (0.45, -0.0002, 1.35), (1.05, 0.0002, 0.85))
+    paths = [builder.write(tmp_path / "walls.ifc")]
+    if copy_offset_m is not None:
+        copy = ModelBuilder.new()
+        copy.box("IfcWall", "wall copy", (-3.0, copy_offset_m, 0.0), (6.0, 0.25, 3.0))
+        paths.append(copy.write(tmp_path / "copy.ifc"))
+    return read_models(paths)
+
+
+def views_of_the_plated_wall() -> dict[str, np.ndarray]:
+    """cam_from_world by name: frontal, the plate and the layer near the image's edge, and oblique at 60
+    and 75 degrees from the wall's normal (from either side); the plate and the layer lie wholly in
+    the frame of every camera of CAMERAS."""
+    target = np.array([0.0, 0.0, 1.5])
+
+    def oblique(angle_deg: float, side: float) -> np.ndarray:
+        a = np.radians(angle_deg)
+        return look_at(target + 6.0 * np.array([side * np.sin(a), -np.cos(a), 0.0]) + [0.0, 0.0, 0.07], target)
+
+    return {"frontal": look_at([0.13, -6.1, 1.47], [0.05, 0.0, 1.52]),
+            "off centre": look_at([0.3, -5.3, 1.6], [-1.2, 0.0, 2.2]),
+            "oblique 60": oblique(60.0, 1.0), "oblique 75": oblique(75.0, -1.0)}
+
+
+def test_a_1mm_plate_and_a_0_2mm_layer_show_their_full_silhouette_on_a_wall_of_better_priority(opengl, tmp_path):
+    model = plated_wall(tmp_path)
+    names = model.column("name")
+    priority = np.arange(model.num_elements, dtype=np.int32)
+    priority[names.index("wall")] = -1  # the wall would win every tie: the plate and the layer are none
+    scene = Scene.from_model(model, priority=priority)
+    gl, reference = opengl.OpenGLRenderer(scene), get_renderer("reference", scene)
+    thin = [names.index("plate"), names.index("layer")]
+    for view, pose in views_of_the_plated_wall().items():
+        for camera in CAMERAS:
+            a, b = gl.render(camera, pose), reference.render(camera, pose)
+            assert (a.element_index == b.element_index).mean() >= 0.999, (view, camera.model)
+            full = gl.full_silhouette_px(camera, pose, thin)
+            in_frame = gl.full_silhouette_px(camera, pose, thin, margin=0.0)
+            for element in thin:
+                assert full[element] == in_frame[element] > 100, (view, camera.model, names[element])
+                assert a.visible_px.get(element, 0) == full[element], (view, camera.model, names[element])
+
+
+@pytest.mark.parametrize("prefer", ["walls.ifc", "copy.ifc"])
+def test_a_copy_04mm_off_goes_to_the_preferred_file_and_the_plate_stays_in_front(opengl, tmp_path, prefer):
+    model = plated_wall(tmp_path, copy_offset_m=0.0004)
+    names = model.column("name")
+    wall, copy, plate = (names.index(name) for name in ("wall", "wall copy", "plate"))
+    scene = Scene.from_model(model, priority=file_priority(model, prefer=(prefer,)))
+    groups = scene.groups()
+    assert groups[wall] == groups[copy] != groups[plate]
+    preferred, other = (wall, copy) if prefer == "walls.ifc" else (copy, wall)
+    gl, reference = opengl.OpenGLRenderer(scene), get_renderer("reference", scene)
+    for view, pose in views_of_the_plated_wall().items():
+        for camera in CAMERAS:
+            a, b = gl.render(camera, pose), reference.render(camera, pose)
+            assert (a.element_index == b.element_index).mean() >= 0.999, (view, camera.model)
+            # the other file's wall shows only on the 0.4 mm rim that the preferred one does not cover
+            assert a.visible_px[preferred] > 10_000, (view, camera.model)
+            assert a.visible_px.get(other, 0) <= 0.001 * a.visible_px[preferred], (view, camera.model)
+            assert a.visible_px[plate] == gl.full_silhouette_px(camera, pose, [plate])[plate], (view, camera.model)
+
+
+def test_more_faces_than_pass_a_stores_exactly_is_a_value_error(opengl, tmp_path, monkeypatch):
+    monkeypatch.setattr(opengl, "_MAX_EXACT_FLOAT", 8)
+    with pytest.raises(ValueError, match="36 faces of 3 elements, at most 8 of each"):
+        opengl.OpenGLRenderer(Scene.from_model(coincident_walls(tmp_path)))
+
+
 def test_triangles_crossing_the_camera_plane_and_behind_it(opengl, tmp_path):
     check_camera_plane_case(tmp_path, opengl.OpenGLRenderer, CAMERAS + [WIDE_FISHEYE])
 
@@ -190,8 +266,11 @@ def test_opengl_renderers_share_the_ray_tables_of_their_distorted_full_silhouett
     renderers = [get_renderer("opengl", Scene.from_model(tekla_model), tables) for _ in range(2)]
     camera, pose = next((c, p) for c, p in zip(CAMERAS, site_poses(tekla_model, 4, 2), strict=False)
                         if not c.is_pinhole)
-    counts = [r.full_silhouette_px(camera, pose, list(range(tekla_model.num_elements))) for r in renderers]
-    assert counts[0] == counts[1] and len(tables) == 1  # the second renderer built no tables of its own
+    counts, kept = [], []
+    for renderer in renderers:
+        counts.append(renderer.full_silhouette_px(camera, pose, list(range(tekla_model.num_elements))))
+        kept.append(len(tables))
+    assert counts[0] == counts[1] and kept[1] == kept[0] > 0  # the second renderer built no tables of its own
     tables.clear()
     assert len(tables) == 0
 
