@@ -5,8 +5,9 @@ The Tekla model of ../shared/data (184k triangles, 1 mm plates), photos of 5472 
 and 18 photos: the marginal seconds per photo are (t18 - t10) / 8. The same photos and poses run with one
 shared OPENCV camera and with a camera per photo (PINHOLE, SIMPLE_RADIAL, OPENCV and FULL_OPENCV in turn,
 each photo's parameters a little different, as bundle adjustment leaves them), the runs alternating so
-that both see the same load. Beside them, in the same run, the per-pixel reference: one Embree ray per
-pixel through the lens model (the `reference` backend), seconds per photo of the same views.
+that both see the same load. Beside them, in the same run, the per-pixel reference on the same views:
+one Embree ray per pixel through the lens model (the goal's measure), and the `reference` backend (that
+plus its exact tie rule), seconds per photo.
 Goals (issue #20): own cameras >= 12x faster per photo than the reference, <= 1.25x the shared camera.
 """
 
@@ -73,20 +74,33 @@ def _label_s(site: Path, out: Path, env: dict) -> float:
     return seconds
 
 
-def _reference_s_per_photo(folder: Path, cameras: list[Camera], poses: list[np.ndarray]) -> float:
+def _reference_s_per_photo(folder: Path, cameras: list[Camera], poses: list[np.ndarray]) -> dict:
+    """Seconds per photo of the per-pixel reference on the same views: one Embree ray per pixel along
+    the lens model's ray (cam_from_img of every pixel centre, one cast: the plain nearest surface), and
+    the `reference` backend (the same plus its exact tie rule, more casts per pixel)."""
     from bimlabel_core.bim.ifc_model import IngestSettings
     from bimlabel_core.bim.model_cache import load_model
+    from bimlabel_core.render import reference
     from bimlabel_core.render.base import Scene, get_renderer
 
     model = load_model([TEKLA], IngestSettings(), folder / "reference-model")
-    renderer = get_renderer("reference", Scene.from_model(model))
-    renderer.render(cameras[0], poses[0])  # builds the Embree scenes
-    times = []
+    scene = Scene.from_model(model)
+    backend = get_renderer("reference", scene)
+    embree = reference._embree_scene(scene.vertices_m.astype(np.float64), scene.faces)
+
+    def one_ray_per_pixel(camera: Camera, pose: np.ndarray) -> None:
+        centre, directions, _ = backend._world_rays(camera, pose)
+        reference._cast(embree, centre, directions)
+
+    timed: dict = {"one_ray_per_pixel": [], "reference_backend": []}
+    one_ray_per_pixel(cameras[0], poses[0])
+    backend.render(cameras[0], poses[0])  # builds its Embree scenes
     for camera, pose in zip(cameras[1:3], poses[1:3], strict=True):
-        start = time.perf_counter()
-        renderer.render(camera, pose)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        for key, run in (("one_ray_per_pixel", one_ray_per_pixel), ("reference_backend", backend.render)):
+            start = time.perf_counter()
+            run(camera, pose)
+            timed[key].append(time.perf_counter() - start)
+    return {key: statistics.median(values) for key, values in timed.items()}
 
 
 def bench_camera_per_photo(quick: bool = False) -> Path:
@@ -125,8 +139,8 @@ def bench_camera_per_photo(quick: bool = False) -> Path:
         "model": "tekla_mini_project.ifc (184k triangles)", "image_size": [spec.width, spec.height],
         "lens_models_own": sorted({c.model for c in own}), "wall": wall, "repeat": repeat,
         "marginal_s_per_photo": {kind: round(v, 3) for kind, v in marginal.items()},
-        "reference_embree_s_per_photo": round(reference, 3),
-        "reference_over_own_camera": round(reference / marginal["own"], 2),
+        "reference_embree_s_per_photo": {key: round(v, 3) for key, v in reference.items()},
+        "reference_over_own_camera": round(reference["one_ray_per_pixel"] / marginal["own"], 2),
         "own_over_shared_camera": round(marginal["own"] / marginal["shared"], 3),
         "goals": GOALS,
     }
