@@ -655,7 +655,6 @@ def _silhouette_kernel(faces, spans, canvas, grid, corners, tiles, near, bands):
     tj_first, tj_end = tiles.tj_first, tiles.tj_end
     tiles_h, tiles_w = -(-canvas.canvas_h // TILE), -(-canvas.canvas_w // TILE)
     tabulated = canvas.kind == TABULATED_RAYS
-    bounded_rows = tabulated and deviation.shape[0] == canvas.height  # the image canvas has no bounds
     n_el = spans.shape[0]
     counts = np.zeros((bands, n_el), np.int64)
     for band in numba.prange(bands):
@@ -683,7 +682,7 @@ def _silhouette_kernel(faces, spans, canvas, grid, corners, tiles, near, bands):
                         mask = np.uint64(0)
                         if in_front and _box_inside(nodes, ti * tiles_w + tj, t):
                             mask = valid[ti, tj]  # every ray of the tile is inside the face's cone
-                        elif in_front and bounded_rows and _tile_over_image(canvas, tj_first, tj_end, ti, tj):
+                        elif in_front and tabulated and _tile_over_image(canvas, tj_first, tj_end, ti, tj):
                             # the image's true rays, row by row
                             for r in range(ti * TILE, (ti + 1) * TILE):
                                 row = _grid_row_bits(t, grid, deviation, r - canvas.my, tj * TILE - canvas.mx,

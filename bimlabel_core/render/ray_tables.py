@@ -286,9 +286,7 @@ def _exact_tile_rays(camera: Camera, slot: np.ndarray, height: int, width: int) 
     order), NaN where a pixel has none or lies outside the image."""
     if slot.max(initial=-1) < 0:
         return np.full((0, TILE, TILE, 2), np.nan)
-    ti, tj = np.nonzero(slot >= 0)
-    order = np.argsort(slot[ti, tj])
-    ti, tj = ti[order], tj[order]
+    ti, tj = np.nonzero(slot >= 0)  # row-major: the order _lattice_slots numbered them in
     out = np.full((len(ti), TILE, TILE, 2), np.nan)
     if not len(ti):
         return out
@@ -497,7 +495,7 @@ def _fill_image(lattice, slot, exact, bounds, grid, rows, valid, deviation):
                         if np.isfinite(x) and np.isfinite(y):
                             rx0, rx1, ry0, ry1 = min(rx0, x), max(rx1, x), min(ry0, y), max(ry1, y)
                             bits |= np.uint64(1) << np.uint64(a * TILE + u)
-                    if n == TILE and tj < whole_w:
+                    if tj < whole_w:  # a whole tile column (n == TILE)
                         dx, dy = (xs[TILE - 1] - xs[0]) / (TILE - 1), (ys[TILE - 1] - ys[0]) / (TILE - 1)
                         ex, ey = 0.0, 0.0
                         for u in range(1, TILE - 1):

@@ -7,23 +7,14 @@ from pathlib import Path
 import pytest
 
 from bimlabel_core.config.site import CacheSettings, read_site
-
-SITE = """\
-name = "mini"
-ifc = "model.ifc"
-
-[[observations]]
-date = 2015-06-26
-images = "photos"
-reconstruction = "sfm"
-registration = "identity"
-"""
+from tests.bimlabel_core.config.test_site import MINIMAL_SITE
 
 
 def _write(tmp_path: Path, tail: str = "") -> Path:
     path = tmp_path / "site" / "site.toml"
     path.parent.mkdir(exist_ok=True)
-    path.write_text(textwrap.dedent(tail) + "\n" + SITE if tail.startswith("cache =") else SITE + "\n" + tail)
+    top_level = tail.startswith("cache =")  # a top-level key goes before the tables
+    path.write_text(textwrap.dedent(tail) + "\n" + MINIMAL_SITE if top_level else MINIMAL_SITE + "\n" + tail)
     return path
 
 
