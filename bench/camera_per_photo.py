@@ -2,7 +2,8 @@
 
 The Tekla model of ../shared/data (184k triangles, 1 mm plates), photos of 5472 x 3648 on local disk,
 `bimlabel label` (a subprocess, fresh output folder, the model already in the user cache) on runs of 10
-and 18 photos: the marginal seconds per photo are (t18 - t10) / 8. The same photos and poses run with one
+and 34 photos: the marginal seconds per photo are (t34 - t10) / 24 (24 photos, so that a run's noise of a
+few seconds moves the figure little). The same photos and poses run with one
 shared OPENCV camera and with a camera per photo (PINHOLE, SIMPLE_RADIAL, OPENCV and FULL_OPENCV in turn,
 each photo's parameters a little different, as bundle adjustment leaves them), the runs alternating so
 that both see the same load. Beside them, in the same run, the per-pixel reference on the same views:
@@ -31,7 +32,7 @@ from bimlabel_core.synth.demo_site import write_reconstruction
 
 REPO = Path(__file__).resolve().parents[1]
 TEKLA = REPO.parent / "shared" / "data" / "ifc" / "samples" / "tekla_mini_project.ifc"
-RUNS = (10, 18)
+RUNS = (10, 34)
 """Photos per run: both above the 8 overlay photos of a date, so the marginal photos have none."""
 GOALS = {"reference_over_own_camera": 12.0, "own_over_shared_camera": 1.25}
 
@@ -126,7 +127,8 @@ def bench_camera_per_photo(quick: bool = False) -> Path:
             for n in RUNS:
                 chosen = cameras[:n] if isinstance(cameras, list) else cameras
                 sites[(kind, n)] = _site(work / f"site-{kind}-{n}", chosen, names[:n], poses[:n], work / "photos")
-        _label_s(sites[("shared", RUNS[0])], work / "warm", env)  # the model into the user cache, numba warm
+        for n in RUNS:  # the model into the user cache, and numba's kernels compiled in both of their variants
+            _label_s(sites[("shared", n)], work / f"warm-{n}", env)  # (one photo in flight, or one per core)
         times: dict = {key: [] for key in sites}
         for k in range(repeat):
             for key, site in sites.items():

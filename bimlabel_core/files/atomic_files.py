@@ -10,11 +10,13 @@ to remove what a killed run left behind.
 
 from __future__ import annotations
 
+import errno
 import os
 import re
 import secrets
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -59,16 +61,25 @@ def write_folder_atomically(folder: str | Path, writer: Callable[[Path], Any]) -
     away (to a ``.old`` name), then removed; when another writer puts the same folder in place at the
     same moment, the last rename wins and both are whole."""
     folder = Path(folder)
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temporary_name(folder)
-    tmp.mkdir()
-    try:
+    with temporary_folder_beside(folder) as tmp:
         writer(tmp)
         replace_folder(tmp, folder)
+    return folder
+
+
+@contextmanager
+def temporary_folder_beside(path: str | Path) -> Iterator[Path]:
+    """A new, empty temporary folder beside `path` (on its file system, so that a rename can put it in
+    place; the parent is created when missing), removed on leaving unless it was renamed away."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temporary_name(path)
+    tmp.mkdir()
+    try:
+        yield tmp
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
-    return folder
 
 
 def replace_folder(new: str | Path, final: str | Path) -> None:
@@ -76,20 +87,27 @@ def replace_folder(new: str | Path, final: str | Path) -> None:
     removed afterwards)."""
     new, final = Path(new), Path(final)
     last: OSError | None = None
-    for _ in range(8):
+    for _ in range(16):
         try:
             os.rename(new, final)  # succeeds at once when final is absent (or an empty folder)
             return
         except OSError as exc:
-            if not final.exists() or not (final.is_dir() or final.is_symlink()):
+            # a folder (or a link) is in the way, put there by another writer and perhaps moved away
+            # again since: move it aside and try again; anything else (no `new`, a file at `final`) is
+            # an error
+            if not (exc.errno in (errno.ENOTEMPTY, errno.EEXIST)
+                    or (exc.errno == errno.ENOTDIR and final.is_symlink())):
                 raise
-            old = temporary_name(final, "old")
-            try:
-                os.rename(final, old)
-            except FileNotFoundError:  # another writer moved it away first: try again
-                continue
-            shutil.rmtree(old, ignore_errors=True)
             last = exc
+        old = temporary_name(final, "old")
+        try:
+            os.rename(final, old)
+        except FileNotFoundError:  # another writer moved it away first: try again
+            continue
+        if old.is_symlink():
+            old.unlink()
+        else:
+            shutil.rmtree(old, ignore_errors=True)
     raise OSError(f"{final}: could not be replaced (another process keeps writing it): {last}")
 
 

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from bimlabel_core.files.atomic_files import TEMPORARY_PATTERN, temporary_name
+from bimlabel_core.files.atomic_files import TEMPORARY_PATTERN, temporary_folder_beside, temporary_name
 
 try:
     import fcntl
@@ -145,10 +145,7 @@ def publish_entry(entry: str | os.PathLike[str], writer: Callable[[Path], Any]) 
     """Write `entry` whole: ``writer(temporary folder beside it)``, then rename that into place. False when
     another process published it first: its entry stays, this copy is dropped."""
     entry = Path(entry)
-    entry.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temporary_name(entry)
-    tmp.mkdir()
-    try:
+    with temporary_folder_beside(entry) as tmp:
         writer(tmp)
         try:
             os.rename(tmp, entry)  # fails when the entry exists (a folder that is not empty)
@@ -157,9 +154,6 @@ def publish_entry(entry: str | os.PathLike[str], writer: Callable[[Path], Any]) 
                 return False
             raise
         return True
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
 
 
 @dataclass(frozen=True)

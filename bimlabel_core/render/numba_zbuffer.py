@@ -39,6 +39,7 @@ from bimlabel_core.render.base import (
     pose_matrix,
 )
 from bimlabel_core.render.depth_ties import WINDOW_CAP
+from bimlabel_core.render.face_bands import band_rows, bin_faces
 from bimlabel_core.render.ray_tables import PINHOLE_RAYS, TABULATED_RAYS, TILE, CameraTables, _ray, _Rays
 from bimlabel_core.runtime.kernel_threads import two_way_kernel
 from bimlabel_core.runtime.scratch_buffers import ScratchBuffers
@@ -134,11 +135,12 @@ class NumbaRenderer:
         tri, bbox = self._triangles(cam_from_world)
         faces = PhotoFaces(tri, bbox, _tile_ranges(bbox, rays.tiles))
         order = np.argsort(tri[:, 10], kind="stable")
+        band_start, band_faces = bin_faces(order, faces.tile_ranges, rays.tiles_h, min(self.bands, rays.tiles_h))
         shape = (camera.height, camera.width)
         index = (scratch or ScratchBuffers()).array("element_index", shape, np.int32)  # the kernel fills it
         depth = np.empty(shape if with_depth else (0, 0), np.float32)
-        _render_kernel(faces, order, self.depth_rule, rays.canvas, rays.grid, rays.tiles, index, depth,
-                       min(self.bands, rays.tiles_h))
+        _render_kernel(faces, band_start, band_faces, self.depth_rule, rays.canvas, rays.grid, rays.tiles, index,
+                       depth)
         return Rendering(index, depth if with_depth else None)
 
     def full_silhouette_px(self, camera: Camera, cam_from_world: npt.ArrayLike, elements: list[int],
@@ -154,8 +156,11 @@ class NumbaRenderer:
             ends = np.cumsum(spans[:, 1] - spans[:, 0])
             spans = np.stack([ends - (spans[:, 1] - spans[:, 0]), ends], axis=1)
         faces = PhotoFaces(tri, bbox, _tile_ranges(bbox, rays.tiles))
-        counts = _silhouette_kernel(faces, spans, rays.canvas, rays.grid, rays.corners, rays.tiles, NEAR_M,
-                                    min(self.bands, rays.tiles_h))
+        face_slot = np.repeat(np.arange(len(spans), dtype=np.int64), spans[:, 1] - spans[:, 0])
+        band_start, band_faces = bin_faces(np.arange(len(face_slot), dtype=np.int64), faces.tile_ranges,
+                                           rays.tiles_h, min(self.bands, rays.tiles_h))
+        counts = _silhouette_kernel(faces, face_slot, len(spans), band_start, band_faces, rays.canvas, rays.grid,
+                                    rays.corners, rays.tiles, NEAR_M)
         out = {int(e): 0 for e in elements}
         out.update({e: int(c) for e, c in zip(wanted, counts, strict=True)})
         return out
@@ -381,6 +386,25 @@ def _edge_planes_hold(t, x_rising, x_falling, y_rising, y_falling):
 
 
 @numba.njit(cache=True, inline="always")
+def _plane_nearer_than(nodes, n, t, far):
+    """False when the face's plane lies beyond camera z = far along every ray of tile n's ray box (so
+    no pixel of the tile can show it, nor tie with what it shows: far is the tile's farthest nearest
+    depth plus the widest tie window). Along the ray (x, y, 1) the depth is t[9] / s with s = A x + B y + C
+    the sum of the three edge functions (_cone_test), largest at one corner of the box. s is taken larger
+    by 1e-12 of the size of the edge functions' terms (which may nearly cancel in the sum, for a small
+    face far away), far above the rounding of a pixel's own sum, so that rounding never skips a tile."""
+    if not far < np.inf:
+        return True
+    x0, x1, y0, y1 = _box(nodes, n)
+    a, b, c = t[0] + t[3] + t[6], t[1] + t[4] + t[7], t[2] + t[5] + t[8]
+    s_max = a * (x1 if a > 0 else x0) + b * (y1 if b > 0 else y0) + c
+    terms = ((abs(t[0]) + abs(t[3]) + abs(t[6])) * max(abs(x0), abs(x1))
+             + (abs(t[1]) + abs(t[4]) + abs(t[7])) * max(abs(y0), abs(y1)) + abs(t[2]) + abs(t[5]) + abs(t[8]))
+    s_max += 1e-12 * terms
+    return s_max > 0.0 and t[9] <= far * s_max
+
+
+@numba.njit(cache=True, inline="always")
 def _tile_may_hit(nodes, n, t, face_box):
     return _box_may_hit(_box(nodes, n), t, face_box)
 
@@ -418,20 +442,21 @@ def _pixel_window(face_box, canvas):
 
 
 @two_way_kernel(cache=True)
-def _render_kernel(faces, order, rule, canvas, grid, tiles, index, depth, bands):
-    """Draw the PhotoFaces in `order` (nearest first) into index (height, width) int32 and, unless it
-    is empty ((0, 0): not wanted), depth (same shape) float32 under the DepthRule, exactly as the
-    reference backend: at a pixel whose nearest surface is face f0 of element e0 at depth z0, the
-    candidates are the elements hit within z0 + window (tie_m between copies of e0, else the coordinate
-    noise, times z0 / h of f0's plane: depth_ties), and the candidate of best priority wins, then the
-    nearest. canvas, grid and tiles are the image's (_Rays).
+def _render_kernel(faces, band_start, band_faces, rule, canvas, grid, tiles, index, depth):
+    """Draw the PhotoFaces, binned by band nearest first (face_bands.bin_faces), into index (height,
+    width) int32 and, unless it is empty ((0, 0): not wanted), depth (same shape) float32 under the
+    DepthRule, exactly as the reference backend: at a pixel whose nearest surface is face f0 of element
+    e0 at depth z0, the candidates are the elements hit within z0 + window (tie_m between copies of e0,
+    else the coordinate noise, times z0 / h of f0's plane: depth_ties), and the candidate of best
+    priority wins, then the nearest. canvas, grid and tiles are the image's (_Rays).
 
     Two passes per band. The first is a plain z-buffer (nearest surface and its face per pixel) that
     marks the tiles where a surface of another element came within `reach` (the widest window) of a
     pixel's nearest so far: whichever of two such surfaces comes second sees the other, or a nearer one,
     as the nearest so far, so every tile with a tie candidate is marked. The second pass draws the faces
-    again into the marked tiles only and picks each pixel's winner among its candidates. A tile whose
-    farthest nearest depth is nearer than a face's nearest point less `reach` is skipped for that face
+    again into the marked tiles only and picks each pixel's winner among its candidates. A face is
+    skipped in a tile when its nearest point, or its plane along every ray of the tile
+    (_plane_nearer_than), lies farther than the tile's farthest nearest depth plus `reach`
     (hierarchical z). Every band starts its rows of index at -1 and keeps its depths in a buffer of its
     own rows, copied to depth only when depth is wanted: no full-frame depth buffer is needed."""
     height, width = index.shape
@@ -443,8 +468,9 @@ def _render_kernel(faces, order, rule, canvas, grid, tiles, index, depth, bands)
     pinhole = canvas.kind == PINHOLE_RAYS
     cap = WINDOW_CAP * max(tie_m, noise_m)  # depth_ties.window_cap_m
     reach = cap  # the widest tie window
+    bands = band_start.shape[0] - 1
     for band in numba.prange(bands):
-        tr0, tr1 = band * tiles_h // bands, (band + 1) * tiles_h // bands
+        tr0, tr1 = band_rows(band, tiles_h, bands)
         rb0, rb1 = min(tr0 * TILE, height), min(tr1 * TILE, height)
         index[rb0:rb1, :] = -1
         band_depth = np.full((rb1 - rb0, width), np.inf, np.float32)
@@ -457,8 +483,8 @@ def _render_kernel(faces, order, rule, canvas, grid, tiles, index, depth, bands)
                 if not marked.any():
                     break
                 winner_depth = band_depth.copy()
-            for o in range(order.shape[0]):
-                f = order[o]
+            for o in range(band_start[band], band_start[band + 1]):
+                f = band_faces[o]
                 r0, r1 = max(tile_ranges[f, 0], tr0), min(tile_ranges[f, 1], tr1)
                 if r0 >= r1:
                     continue
@@ -475,9 +501,12 @@ def _render_kernel(faces, order, rule, canvas, grid, tiles, index, depth, bands)
                     for tj in range(tile_ranges[f, 2], tile_ranges[f, 3]):
                         if second and not marked[ti - tr0, tj]:
                             continue
-                        if z_min > tile_far[ti - tr0, tj] + reach:
+                        far = tile_far[ti - tr0, tj] + reach
+                        if z_min > far:
                             continue
                         if not _tile_may_hit(nodes, ti * tiles_w + tj, t, face_box):
+                            continue
+                        if not _plane_nearer_than(nodes, ti * tiles_w + tj, t, far):
                             continue
                         wrote = False
                         for r in range(max(ti * TILE, row0), min((ti + 1) * TILE, height, row1)):
@@ -641,10 +670,11 @@ def _tile_off_image(canvas, ti, tj):
 
 
 @two_way_kernel(cache=True)
-def _silhouette_kernel(faces, spans, canvas, grid, corners, tiles, near, bands):
+def _silhouette_kernel(faces, face_slot, n_el, band_start, band_faces, canvas, grid, corners, tiles, near):
     """Pixels of each element's union of faces (no occlusion) on the canvas (_Rays: canvas, grid, corners,
-    tiles): the PhotoFaces [spans[e, 0], spans[e, 1]) are element e's, counted per element (returns (n,)
-    int64).
+    tiles): PhotoFace f is element face_slot[f]'s (0 .. n_el - 1, the faces of each element one run),
+    counted per element (returns (n_el,) int64). The faces come binned by band in face order
+    (face_bands.bin_faces), so each band meets an element's faces one after the other.
     One 64-bit mask per tile, stamped with the element being counted, so no per-element image is ever
     allocated. A tile the element already covers whole is skipped; rows whose rays are linear (an
     undistorted camera, or outside the image) are filled by intervals (_row_bits), the rows of a
@@ -655,63 +685,75 @@ def _silhouette_kernel(faces, spans, canvas, grid, corners, tiles, near, bands):
     tj_first, tj_end = tiles.tj_first, tiles.tj_end
     tiles_h, tiles_w = -(-canvas.canvas_h // TILE), -(-canvas.canvas_w // TILE)
     tabulated = canvas.kind == TABULATED_RAYS
-    n_el = spans.shape[0]
+    bands = band_start.shape[0] - 1
     counts = np.zeros((bands, n_el), np.int64)
     for band in numba.prange(bands):
-        tr0, tr1 = band * tiles_h // bands, (band + 1) * tiles_h // bands
+        tr0, tr1 = band_rows(band, tiles_h, bands)
         n_tiles = (tr1 - tr0) * tiles_w
         stamp = np.full(n_tiles, -1, np.int64)
         bits = np.zeros(n_tiles, np.uint64)
         touched = np.empty(n_tiles, np.int64)
-        for e in range(n_el):
-            n_touched = 0
-            for f in range(spans[e, 0], spans[e, 1]):
-                r0, r1 = max(tile_ranges[f, 0], tr0), min(tile_ranges[f, 1], tr1)
-                if r0 >= r1:
-                    continue
-                t = tri[f]
-                in_front = t[10] > near  # all three corners in front: every hit is beyond `near`
-                face_box = _box(bbox, f)
-                for ti in range(r0, r1):
-                    for tj in range(tile_ranges[f, 2], tile_ranges[f, 3]):
-                        slot = (ti - tr0) * tiles_w + tj
-                        if stamp[slot] == e and bits[slot] == valid[ti, tj]:
-                            continue  # the element already covers the whole tile
-                        if not _tile_may_hit(nodes, ti * tiles_w + tj, t, face_box):
-                            continue
-                        mask = np.uint64(0)
-                        if in_front and _box_inside(nodes, ti * tiles_w + tj, t):
-                            mask = valid[ti, tj]  # every ray of the tile is inside the face's cone
-                        elif in_front and tabulated and _tile_over_image(canvas, tj_first, tj_end, ti, tj):
-                            # the image's true rays, row by row
-                            for r in range(ti * TILE, (ti + 1) * TILE):
-                                row = _grid_row_bits(t, grid, deviation, r - canvas.my, tj * TILE - canvas.mx,
-                                                     tj - tj_first)
-                                mask |= row << np.uint64((r - ti * TILE) * TILE)
-                            mask &= valid[ti, tj]
-                        elif in_front and (not tabulated or _tile_off_image(canvas, ti, tj)):
-                            c0 = tj * TILE
-                            n = min(TILE, canvas.canvas_w - c0)
-                            for r in range(ti * TILE, min((ti + 1) * TILE, canvas.canvas_h)):
-                                row = _row_bits(t, canvas, grid, corners, r, c0, n)
-                                mask |= row << np.uint64((r - ti * TILE) * TILE)
-                            mask &= valid[ti, tj]
-                        else:
-                            for r in range(ti * TILE, min((ti + 1) * TILE, canvas.canvas_h)):
-                                for c in range(tj * TILE, min((tj + 1) * TILE, canvas.canvas_w)):
-                                    x, y = _ray(canvas, grid, corners, r, c)
-                                    if cone_depth(t, x, y, near) < np.inf:
-                                        bit = (r - ti * TILE) * TILE + c - tj * TILE
-                                        mask |= np.uint64(1) << np.uint64(bit)
-                        if mask:
-                            if stamp[slot] != e:
-                                stamp[slot] = e
-                                bits[slot] = np.uint64(0)
-                                touched[n_touched] = slot
-                                n_touched += 1
-                            bits[slot] |= mask
-            total = 0
-            for k in range(n_touched):
-                total += _popcount(bits[touched[k]])
-            counts[band, e] = total
+        e, n_touched = -1, 0
+        for o in range(band_start[band], band_start[band + 1]):
+            f = band_faces[o]
+            if face_slot[f] != e:  # the next element's faces: the last one's count is complete
+                if e >= 0:
+                    counts[band, e] = _bits_total(bits, touched, n_touched)
+                e, n_touched = face_slot[f], 0
+            r0, r1 = max(tile_ranges[f, 0], tr0), min(tile_ranges[f, 1], tr1)
+            if r0 >= r1:
+                continue
+            t = tri[f]
+            in_front = t[10] > near  # all three corners in front: every hit is beyond `near`
+            face_box = _box(bbox, f)
+            for ti in range(r0, r1):
+                for tj in range(tile_ranges[f, 2], tile_ranges[f, 3]):
+                    slot = (ti - tr0) * tiles_w + tj
+                    if stamp[slot] == e and bits[slot] == valid[ti, tj]:
+                        continue  # the element already covers the whole tile
+                    if not _tile_may_hit(nodes, ti * tiles_w + tj, t, face_box):
+                        continue
+                    mask = np.uint64(0)
+                    if in_front and _box_inside(nodes, ti * tiles_w + tj, t):
+                        mask = valid[ti, tj]  # every ray of the tile is inside the face's cone
+                    elif in_front and tabulated and _tile_over_image(canvas, tj_first, tj_end, ti, tj):
+                        # the image's true rays, row by row
+                        for r in range(ti * TILE, (ti + 1) * TILE):
+                            row = _grid_row_bits(t, grid, deviation, r - canvas.my, tj * TILE - canvas.mx,
+                                                 tj - tj_first)
+                            mask |= row << np.uint64((r - ti * TILE) * TILE)
+                        mask &= valid[ti, tj]
+                    elif in_front and (not tabulated or _tile_off_image(canvas, ti, tj)):
+                        c0 = tj * TILE
+                        n = min(TILE, canvas.canvas_w - c0)
+                        for r in range(ti * TILE, min((ti + 1) * TILE, canvas.canvas_h)):
+                            row = _row_bits(t, canvas, grid, corners, r, c0, n)
+                            mask |= row << np.uint64((r - ti * TILE) * TILE)
+                        mask &= valid[ti, tj]
+                    else:
+                        for r in range(ti * TILE, min((ti + 1) * TILE, canvas.canvas_h)):
+                            for c in range(tj * TILE, min((tj + 1) * TILE, canvas.canvas_w)):
+                                x, y = _ray(canvas, grid, corners, r, c)
+                                if cone_depth(t, x, y, near) < np.inf:
+                                    bit = (r - ti * TILE) * TILE + c - tj * TILE
+                                    mask |= np.uint64(1) << np.uint64(bit)
+                        mask &= valid[ti, tj]  # the pixels beyond the margins asked for are not counted
+                    if mask:
+                        if stamp[slot] != e:
+                            stamp[slot] = e
+                            bits[slot] = np.uint64(0)
+                            touched[n_touched] = slot
+                            n_touched += 1
+                        bits[slot] |= mask
+        if e >= 0:
+            counts[band, e] = _bits_total(bits, touched, n_touched)
     return counts.sum(axis=0)
+
+
+@numba.njit(cache=True, inline="always")
+def _bits_total(bits, touched, n_touched):
+    """Set bits of the masks of the first n_touched tiles listed in touched."""
+    total = 0
+    for k in range(n_touched):
+        total += _popcount(bits[touched[k]])
+    return total

@@ -79,10 +79,11 @@ class TileTable(NamedTuple):
     """(tiles_h * TILE, tiles_w, 4) float32 ray box of each tile's row of pixels, widened by a float32
     step (for the main pass of a distorted camera; (1, 1, 4) otherwise)."""
     valid: npt.NDArray[np.uint64]
-    """(tiles_h, tiles_w) uint64 mask of each tile's pixels that have a ray (bit (r % TILE) * TILE + c % TILE)."""
+    """(tiles_h, tiles_w) uint64 mask of each tile's pixels that have a ray and lie within the margins asked
+    for (bit (r % TILE) * TILE + c % TILE; margin_rays)."""
     deviation: npt.NDArray[np.float32]
     """(height, tj_end - tj_first, 2) float32 per image row and tile column over the image: how far the
-    row's true rays stray from the line between its end rays (_fill_image, _row_deviation; a distorted
+    row's true rays stray from the line between its end rays (_fill_image; a distorted
     camera only, (1, 1, 2) zeros otherwise)."""
     tj_first: int
     """First canvas tile column lying wholly over the image."""
@@ -100,6 +101,10 @@ MARGIN_STEP = 4
 BOUND_SAFETY = 4.0
 """The interpolation error bound is this many times its estimate from the lattice's fourth differences
 (which the error follows to within a few per cent for the lens models' smooth inverses)."""
+INTERPOLATED = -1
+"""_lattice_slots of a cell whose rays are the lattice's bicubic interpolation (all of them defined)."""
+NO_RAYS = -2
+"""_lattice_slots of a cell deep in a region without rays."""
 _LAGRANGE_MAX = 0.5625 / 24
 """The largest |(t + 1) t (t - 1) (t - 2)| / 24 for t in [0, 1]: a cubic's error over h^4 times the
 fourth derivative."""
@@ -155,15 +160,16 @@ def image_rays(camera: Camera, take: Callable[[tuple, type], np.ndarray] = np.em
 def margin_rays(camera: Camera, margin_px: tuple[int, int], image: _Rays,
                 take: Callable[[tuple, type], np.ndarray] = np.empty) -> _Rays:
     """The tables of camera's image widened by margin_px (mx, my) pixels on each side; `image` is the
-    camera's image_rays (its grid, and where the margins are whole tiles its tile tables, are reused);
-    take: as image_rays'."""
+    camera's image_rays (its grid and, for a distorted camera, its tile tables are reused); take: as
+    image_rays'. A distorted camera's canvas is widened further, to whole tiles (Canvas.mx, .my), its
+    extra pixels without a bit in TileTable.valid."""
     mx, my = (int(m) for m in margin_px)
     height, width = camera.height, camera.width
     canvas_w, canvas_h = width + 2 * mx, height + 2 * my
-    tj_first = -(-mx // TILE)
-    tj_end = max(tj_first, (mx + width) // TILE)
     zeros2, zeros4 = np.zeros((1, 1, 2), np.float32), np.zeros((1, 1, 4), np.float32)
     if camera.is_pinhole:
+        tj_first = -(-mx // TILE)
+        tj_end = max(tj_first, (mx + width) // TILE)
         canvas = Canvas(PINHOLE_RAYS, *_pinhole(camera), mx, my, height, width, canvas_h, canvas_w)
         nodes, level_info, bounds = _pyramid(-(-canvas_h // TILE), -(-canvas_w // TILE), take)
         valid = take(bounds.shape[:2], np.uint64)
@@ -171,18 +177,19 @@ def margin_rays(camera: Camera, margin_px: tuple[int, int], image: _Rays,
         _pyramid_levels(nodes, level_info)
         tiles = TileTable(nodes, level_info, zeros4, valid, zeros2, tj_first, tj_end)
         return _Rays(canvas, zeros2, np.zeros((1, 1, 2)), tiles)
-    canvas = Canvas(TABULATED_RAYS, 0.0, 0.0, 0.0, 0.0, mx, my, height, width, canvas_h, canvas_w)
+    # the canvas is widened to whole tiles, so that its tiles over the image are the image's (their
+    # boxes, masks and row deviations reused); the pixels beyond the margins asked for have no bit in
+    # `valid`, so they are never drawn or counted
+    wx, wy = -(-mx // TILE) * TILE, -(-my // TILE) * TILE
+    canvas = Canvas(TABULATED_RAYS, 0.0, 0.0, 0.0, 0.0, wx, wy, height, width, height + 2 * wy, width + 2 * wx)
     corners = _margin_corners(camera, canvas, take)
-    aligned = mx % TILE == 0 and my % TILE == 0
     image_bounds = image.tiles.nodes[:image.tiles.valid.size].reshape(*image.tiles.valid.shape, 4)
-    nodes, level_info, bounds = _pyramid(-(-canvas_h // TILE), -(-canvas_w // TILE), take)
+    nodes, level_info, bounds = _pyramid(-(-canvas.canvas_h // TILE), -(-canvas.canvas_w // TILE), take)
     valid = take(bounds.shape[:2], np.uint64)
-    _canvas_tile_bounds(canvas, image.grid, corners, image_bounds, image.tiles.valid, aligned, bounds, valid)
+    window = np.array([wy - my, wy + height + my, wx - mx, wx + width + mx], np.int64)
+    _canvas_tile_bounds(canvas, image.grid, corners, image_bounds, image.tiles.valid, window, bounds, valid)
     _pyramid_levels(nodes, level_info)
-    # how far the rows' rays over the image stray from the line between their end rays (silhouettes
-    # fill rows by intervals): the image's own table where the tiles line up
-    deviation = image.tiles.deviation if aligned else _row_deviation(image.grid, mx, tj_first, tj_end)
-    tiles = TileTable(nodes, level_info, zeros4, valid, deviation, tj_first, tj_end)
+    tiles = TileTable(nodes, level_info, zeros4, valid, image.tiles.deviation, wx // TILE, (wx + width) // TILE)
     return _Rays(canvas, image.grid, corners, tiles)
 
 
@@ -253,10 +260,11 @@ class ArrayPool:
             for k, array in enumerate(self._free):
                 total += array.nbytes
                 if total > self.KEPT_BYTES:
-                    for dropped in self._free[k:]:
-                        self._users.pop(id(dropped), None)
                     del self._free[k:]
                     break
+            # forget only arrays no table uses any more: an array dropped here may come back through
+            # another table that shares it (a canvas shares its image's grid), still held by a render
+            self._users = {key: users for key, users in self._users.items() if any(u() is not None for u in users)}
 
     def take(self, shape: tuple, dtype) -> np.ndarray:
         """An array of shape and dtype, contents undefined: a retired one no table uses, else a new one."""
@@ -335,30 +343,6 @@ def _ray(canvas, grid, corners, r, c):
     return x, y
 
 
-@numba.njit(cache=True, parallel=True)
-def _row_deviation(grid, mx, tj_first, tj_end):
-    """Per image row and canvas tile column over the image: the largest |x - line| and |y - line| of
-    the tile row's rays, line being the straight interpolation between its first and last ray
-    (float32, rounded up)."""
-    height = grid.shape[0]
-    out = np.zeros((height, max(0, tj_end - tj_first), 2), np.float32)
-    for r in numba.prange(height):
-        for k in range(tj_end - tj_first):
-            c0 = (tj_first + k) * TILE - mx
-            x0, y0 = np.float64(grid[r, c0, 0]), np.float64(grid[r, c0, 1])
-            dx = (np.float64(grid[r, c0 + TILE - 1, 0]) - x0) / (TILE - 1)
-            dy = (np.float64(grid[r, c0 + TILE - 1, 1]) - y0) / (TILE - 1)
-            ex, ey = 0.0, 0.0
-            for u in range(TILE):
-                ex = max(ex, abs(np.float64(grid[r, c0 + u, 0]) - (x0 + dx * u)))
-                ey = max(ey, abs(np.float64(grid[r, c0 + u, 1]) - (y0 + dy * u)))
-            if not (np.isfinite(ex) and np.isfinite(ey)):
-                ex, ey = np.inf, np.inf
-            out[r, k, 0] = np.nextafter(np.float32(ex), np.float32(np.inf))
-            out[r, k, 1] = np.nextafter(np.float32(ey), np.float32(np.inf))
-    return out
-
-
 def _pinhole(camera: Camera) -> tuple[float, float, float, float]:
     """(fx, fy, cx, cy) of a camera without distortion."""
     k = camera.calibration_matrix()
@@ -405,11 +389,13 @@ def _pyramid_levels(nodes, level_info):
 
 @numba.njit(cache=True, parallel=True)
 def _lattice_slots(lattice, cells_h, cells_w, tolerance):
-    """Per lattice cell (cells_h, cells_w): -1 where the bicubic interpolation of the lattice is within
-    `tolerance` (bounded from its fourth differences) or where every node of the cell's stencil has no
-    ray (deep in a region without rays); else a running slot number (the cells to solve exactly).
+    """Per lattice cell (cells_h, cells_w): INTERPOLATED (-1) where the bicubic interpolation of the
+    lattice is within `tolerance` (bounded from its fourth differences; every node of the stencil has a
+    ray), NO_RAYS (-2) where no node of the cell's stencil has a ray (deep in a region without rays); else
+    a running slot number (the cells to solve exactly).
     lattice: (cells_h + 5, cells_w + 5, 2) nodes k = -2 .. cells + 2 of each axis (index k + 2)."""
     fails = np.zeros((cells_h, cells_w), np.bool_)
+    undefined = np.zeros((cells_h, cells_w), np.bool_)
     for ci in numba.prange(cells_h):
         for cj in range(cells_w):
             finite, defined, bound = True, False, 0.0
@@ -427,13 +413,16 @@ def _lattice_slots(lattice, cells_h, cells_w, tolerance):
                             across = _fourth_difference(lattice, ci + centre - 2, cj + 1 + m, 1, 0, k)
                             bound = max(bound, abs(along) + abs(across))
             fails[ci, cj] = defined and not (finite and BOUND_SAFETY * _LAGRANGE_MAX * bound <= tolerance)
-    slot = np.full((cells_h, cells_w), -1, np.int64)
+            undefined[ci, cj] = not defined
+    slot = np.full((cells_h, cells_w), INTERPOLATED, np.int64)
     n = 0
     for ci in range(cells_h):
         for cj in range(cells_w):
             if fails[ci, cj]:
                 slot[ci, cj] = n
                 n += 1
+            elif undefined[ci, cj]:
+                slot[ci, cj] = NO_RAYS
     return slot
 
 
@@ -476,25 +465,32 @@ def _fill_image(lattice, slot, exact, bounds, grid, rows, valid, deviation):
                 r = ti * TILE + a
                 rx0, rx1, ry0, ry1 = np.inf, -np.inf, np.inf, -np.inf
                 if r < height:
-                    if s < 0:  # the row's values at the stencil's four node columns, then along the row
+                    if s == INTERPOLATED:  # the row's values at the stencil's four node columns, then along it
                         wv = weights[a]
                         q0x, q1x = _column(lattice, ti, tj, wv, 0), _column(lattice, ti, tj + 1, wv, 0)
                         q2x, q3x = _column(lattice, ti, tj + 2, wv, 0), _column(lattice, ti, tj + 3, wv, 0)
                         q0y, q1y = _column(lattice, ti, tj, wv, 1), _column(lattice, ti, tj + 1, wv, 1)
                         q2y, q3y = _column(lattice, ti, tj + 2, wv, 1), _column(lattice, ti, tj + 3, wv, 1)
-                        for u in range(n):
+                        for u in range(n):  # every ray defined: no test per pixel
                             w0, w1, w2, w3 = weights[u, 0], weights[u, 1], weights[u, 2], weights[u, 3]
-                            xs[u] = np.float32(w0 * q0x + w1 * q1x + w2 * q2x + w3 * q3x)
-                            ys[u] = np.float32(w0 * q0y + w1 * q1y + w2 * q2y + w3 * q3y)
-                    else:
-                        for u in range(n):
-                            xs[u], ys[u] = np.float32(exact[s, a, u, 0]), np.float32(exact[s, a, u, 1])
-                    for u in range(n):
-                        x, y = xs[u], ys[u]
-                        grid[r, tj * TILE + u, 0], grid[r, tj * TILE + u, 1] = x, y
-                        if np.isfinite(x) and np.isfinite(y):
+                            x = np.float32(w0 * q0x + w1 * q1x + w2 * q2x + w3 * q3x)
+                            y = np.float32(w0 * q0y + w1 * q1y + w2 * q2y + w3 * q3y)
+                            xs[u], ys[u] = x, y
+                            grid[r, tj * TILE + u, 0], grid[r, tj * TILE + u, 1] = x, y
                             rx0, rx1, ry0, ry1 = min(rx0, x), max(rx1, x), min(ry0, y), max(ry1, y)
-                            bits |= np.uint64(1) << np.uint64(a * TILE + u)
+                        bits |= ((np.uint64(1) << np.uint64(n)) - np.uint64(1)) << np.uint64(a * TILE)
+                    else:
+                        for u in range(n):  # the exact rays, or none (NO_RAYS)
+                            if s >= 0:
+                                xs[u], ys[u] = np.float32(exact[s, a, u, 0]), np.float32(exact[s, a, u, 1])
+                            else:
+                                xs[u], ys[u] = np.nan, np.nan
+                        for u in range(n):
+                            x, y = xs[u], ys[u]
+                            grid[r, tj * TILE + u, 0], grid[r, tj * TILE + u, 1] = x, y
+                            if np.isfinite(x) and np.isfinite(y):
+                                rx0, rx1, ry0, ry1 = min(rx0, x), max(rx1, x), min(ry0, y), max(ry1, y)
+                                bits |= np.uint64(1) << np.uint64(a * TILE + u)
                     if tj < whole_w:  # a whole tile column (n == TILE)
                         dx, dy = (xs[TILE - 1] - xs[0]) / (TILE - 1), (ys[TILE - 1] - ys[0]) / (TILE - 1)
                         ex, ey = 0.0, 0.0
@@ -503,15 +499,32 @@ def _fill_image(lattice, slot, exact, bounds, grid, rows, valid, deviation):
                             ey = max(ey, abs(ys[u] - (ys[0] + dy * u)))
                         if not (np.isfinite(ex) and np.isfinite(ey) and np.isfinite(dx) and np.isfinite(dy)):
                             ex, ey = np.inf, np.inf
-                        deviation[r, tj, 0] = np.nextafter(np.float32(ex), np.float32(np.inf))
-                        deviation[r, tj, 1] = np.nextafter(np.float32(ey), np.float32(np.inf))
+                        deviation[r, tj, 0] = _up32(ex)
+                        deviation[r, tj, 1] = _up32(ey)
                 x0, x1, y0, y1 = min(x0, rx0), max(x1, rx1), min(y0, ry0), max(y1, ry1)
-                rows[r, tj, 0] = np.nextafter(np.float32(rx0), np.float32(-np.inf))
-                rows[r, tj, 1] = np.nextafter(np.float32(rx1), np.float32(np.inf))
-                rows[r, tj, 2] = np.nextafter(np.float32(ry0), np.float32(-np.inf))
-                rows[r, tj, 3] = np.nextafter(np.float32(ry1), np.float32(np.inf))
+                rows[r, tj, 0] = _down32(rx0)
+                rows[r, tj, 1] = _up32(rx1)
+                rows[r, tj, 2] = _down32(ry0)
+                rows[r, tj, 3] = _up32(ry1)
             valid[ti, tj] = bits
             bounds[ti, tj, 0], bounds[ti, tj, 1], bounds[ti, tj, 2], bounds[ti, tj, 3] = x0, x1, y0, y1
+
+
+@numba.njit(cache=True, inline="always")
+def _up32(v):
+    """A float32 at least one float32 step above v (a float32 value in float64; inf and NaN kept): v plus
+    twice its relative float32 step, so inline arithmetic rather than a libm nextafterf per value."""
+    if not np.isfinite(v):
+        return np.float32(v)
+    return np.float32(v + abs(v) * 2.0 ** -22 + 1e-37)
+
+
+@numba.njit(cache=True, inline="always")
+def _down32(v):
+    """A float32 at least one float32 step below v (as _up32)."""
+    if not np.isfinite(v):
+        return np.float32(v)
+    return np.float32(v - abs(v) * 2.0 ** -22 - 1e-37)
 
 
 @numba.njit(cache=True, inline="always")
@@ -551,7 +564,7 @@ def _corners_from_lattice(lattice, slot, corners):
 
 
 def _corner_cells(slot: np.ndarray, tiles_h: int, tiles_w: int) -> np.ndarray:
-    """(tiles_h + 1, tiles_w + 1) the slot of the lattice cell each tile corner lies in (-1: none)."""
+    """(tiles_h + 1, tiles_w + 1) the slot of the lattice cell each tile corner lies in (negative: none)."""
     cells_h, cells_w = slot.shape
     ci = np.minimum(np.arange(tiles_h + 1) // MARGIN_STEP, cells_h - 1)
     cj = np.minimum(np.arange(tiles_w + 1) // MARGIN_STEP, cells_w - 1)
@@ -588,12 +601,13 @@ def _canvas_bits(n_rows, n_cols):
 
 
 @numba.njit(cache=True, parallel=True)
-def _canvas_tile_bounds(canvas, grid, corners, image_bounds, image_valid, aligned, bounds, valid):
-    """Ray boxes and masks of the tiles of a distorted camera's widened canvas. A tile wholly outside the
-    image takes its rays bilinearly from its four corners (_ray), so its box is theirs (all its pixels
-    have rays, or none); a tile wholly over the image of a canvas whose margins are whole tiles is the
-    image's tile; the others (the image's border) are found pixel by pixel. Into bounds (tiles_h,
-    tiles_w, 4) and valid (tiles_h, tiles_w)."""
+def _canvas_tile_bounds(canvas, grid, corners, image_bounds, image_valid, window, bounds, valid):
+    """Ray boxes and masks of the tiles of a distorted camera's widened canvas, whose margins are whole
+    tiles. A tile wholly over the image is the image's tile; a tile wholly outside it takes its rays
+    bilinearly from its four corners (_ray), so its box is theirs (all its pixels have rays, or none); the
+    others (the image's last partial tile row and column) are found pixel by pixel. Only the pixels of
+    `window` (canvas rows [window[0], window[1]) and columns [window[2], window[3]), the margins asked
+    for) have bits in a mask. Into bounds (tiles_h, tiles_w, 4) and valid (tiles_h, tiles_w)."""
     canvas_h, canvas_w = canvas.canvas_h, canvas.canvas_w
     tiles_h, tiles_w = -(-canvas_h // TILE), -(-canvas_w // TILE)
     for ti in numba.prange(tiles_h):
@@ -603,7 +617,7 @@ def _canvas_tile_bounds(canvas, grid, corners, image_bounds, image_valid, aligne
             r1, c1 = min(r0 + TILE, canvas_h), min(c0 + TILE, canvas_w)
             over = (r0 >= canvas.my and r1 <= canvas.my + canvas.height and c0 >= canvas.mx
                     and c1 <= canvas.mx + canvas.width)
-            if aligned and over and r1 - r0 == TILE and c1 - c0 == TILE:
+            if over and r1 - r0 == TILE and c1 - c0 == TILE:
                 ii, jj = (r0 - canvas.my) // TILE, (c0 - canvas.mx) // TILE
                 for k in range(4):
                     bounds[ti, tj, k] = image_bounds[ii, jj, k]
@@ -620,7 +634,7 @@ def _canvas_tile_bounds(canvas, grid, corners, image_bounds, image_valid, aligne
                         finite = finite and np.isfinite(x) and np.isfinite(y)
                         x0, x1, y0, y1 = min(x0, x), max(x1, x), min(y0, y), max(y1, y)
                 if finite:
-                    valid[ti, tj] = _canvas_bits(r1 - r0, c1 - c0)
+                    valid[ti, tj] = _window_bits(r0, c0, r1, c1, window)
                 else:
                     x0, x1, y0, y1 = np.inf, -np.inf, np.inf, -np.inf
             else:
@@ -630,4 +644,22 @@ def _canvas_tile_bounds(canvas, grid, corners, image_bounds, image_valid, aligne
                         if np.isfinite(x) and np.isfinite(y):
                             x0, x1, y0, y1 = min(x0, x), max(x1, x), min(y0, y), max(y1, y)
                             valid[ti, tj] |= np.uint64(1) << np.uint64((r - r0) * TILE + c - c0)
+                valid[ti, tj] &= _window_bits(r0, c0, r1, c1, window)
+            if valid[ti, tj] == 0:
+                x0, x1, y0, y1 = np.inf, -np.inf, np.inf, -np.inf
             bounds[ti, tj, 0], bounds[ti, tj, 1], bounds[ti, tj, 2], bounds[ti, tj, 3] = x0, x1, y0, y1
+
+
+@numba.njit(cache=True, inline="always")
+def _window_bits(r0, c0, r1, c1, window):
+    """The mask of the pixels of the tile at canvas pixel (r0, c0), ending at (r1, c1) (exclusive), that
+    lie within window (row start, row end, column start, column end)."""
+    ra, rb = max(r0, window[0]), min(r1, window[1])
+    ca, cb = max(c0, window[2]), min(c1, window[3])
+    if ra >= rb or ca >= cb:
+        return np.uint64(0)
+    row = ((np.uint64(1) << np.uint64(cb - ca)) - np.uint64(1)) << np.uint64(ca - c0)
+    bits = np.uint64(0)
+    for r in range(ra, rb):
+        bits |= row << np.uint64((r - r0) * TILE)
+    return bits

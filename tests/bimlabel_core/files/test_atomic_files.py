@@ -90,3 +90,11 @@ def test_stale_temporaries_are_removed_and_nothing_else(tmp_path):
     removed = atomic_files.remove_stale_temporaries(tmp_path)
     assert sorted(removed) == sorted([stale_folder, stale_file, old])
     assert sorted(tmp_path.iterdir()) == sorted(keep)
+
+
+def test_a_file_in_the_way_of_a_folder_is_an_error_naming_it(tmp_path):
+    (tmp_path / "f").write_text("a file, not a folder")
+    with pytest.raises(OSError):
+        atomic_files.write_folder_atomically(tmp_path / "f", lambda tmp: (tmp / "x").write_text("x"))
+    assert (tmp_path / "f").read_text() == "a file, not a folder"
+    assert [p.name for p in tmp_path.iterdir()] == ["f"]  # no temporary left

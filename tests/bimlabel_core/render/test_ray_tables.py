@@ -50,7 +50,8 @@ def test_image_rays_are_the_lens_models_to_the_float32_rounding(camera):
 
 @pytest.mark.parametrize("camera", LENSES, ids=lambda c: c.model)
 def test_tile_tables_bound_every_pixels_ray_and_mark_the_pixels_that_have_one(camera):
-    for rays in (image_rays(camera), margin_rays(camera, canvas_margin_px(camera, 0.5), image_rays(camera))):
+    margin_px = canvas_margin_px(camera, 0.5)  # (322, 242): not whole tiles
+    for rays, asked in ((image_rays(camera), (0, 0)), (margin_rays(camera, margin_px, image_rays(camera)), margin_px)):
         canvas = rays.canvas
         rows = np.arange(canvas.canvas_h)
         cols = np.arange(canvas.canvas_w)
@@ -61,11 +62,20 @@ def test_tile_tables_bound_every_pixels_ray_and_mark_the_pixels_that_have_one(ca
         bit = (rows[:, None] % TILE) * TILE + cols[None, :] % TILE
         valid = (rays.tiles.valid[ti, tj] >> bit.astype(np.uint64)) & np.uint64(1)
         finite = np.isfinite(xy).all(axis=2)
-        np.testing.assert_array_equal(valid.astype(bool), finite)
+        np.testing.assert_array_equal(valid.astype(bool), finite & _asked(rays, asked))
         box = boxes[ti, tj]
         x, y = xy[..., 0], xy[..., 1]
         inside = (box[..., 0] <= x) & (x <= box[..., 1]) & (box[..., 2] <= y) & (y <= box[..., 3])
-        assert inside[finite].all()
+        assert inside[valid.astype(bool)].all()
+
+
+def _asked(rays, margin_px: tuple[int, int]) -> np.ndarray:
+    """(canvas_h, canvas_w) bool: the canvas pixels within margin_px of the image (a distorted camera's
+    canvas is widened to whole tiles beyond them)."""
+    canvas, (mx, my) = rays.canvas, margin_px
+    ir = np.arange(canvas.canvas_h)[:, None] - canvas.my
+    ic = np.arange(canvas.canvas_w)[None, :] - canvas.mx
+    return (-my <= ir) & (ir < canvas.height + my) & (-mx <= ic) & (ic < canvas.width + mx)
 
 
 def _canvas_rays(rays) -> np.ndarray:
@@ -115,8 +125,10 @@ def test_cameras_equal_to_the_last_bit_share_one_set_up_and_others_do_not():
     assert tables.canvas(other, (0, 0)) is not tables.canvas(first, (0, 0)) and len(tables) == 2
 
 
-def test_full_silhouettes_of_distorted_cameras_agree_with_the_reference(tmp_path):
-    """Elements reaching far out of the frame: their full silhouettes count the canvas around the image."""
+@pytest.mark.parametrize("margin", [1.0, 0.27])  # margins of whole tiles, and (130, 97) px: not
+def test_full_silhouettes_of_distorted_cameras_agree_with_the_reference(tmp_path, margin):
+    """Elements reaching far out of the frame: their full silhouettes count the canvas around the image,
+    up to the margin asked for (a distorted camera's canvas is widened to whole tiles beyond it)."""
     builder = ModelBuilder.new()
     builder.box("IfcWall", "long wall", (-30.0, 0.0, 0.0), (60.0, 0.25, 3.0))
     builder.box("IfcSlab", "slab", (-20.0, -12.0, -0.3), (40.0, 24.0, 0.3))
@@ -128,9 +140,9 @@ def test_full_silhouettes_of_distorted_cameras_agree_with_the_reference(tmp_path
     for camera in CAMERAS[1:]:
         for pose in (look_at([0.5, -7.0, 1.6], [0.0, 0.0, 1.4]), look_at([-6.0, -5.0, 2.5], [1.0, 0.0, 1.0])):
             elements = list(range(model.num_elements))
-            a = numba.full_silhouette_px(camera, pose, elements)
-            b = reference.full_silhouette_px(camera, pose, elements)
-            assert sum(b.values()) > 1.5 * camera.width * camera.height  # well beyond the frame
+            a = numba.full_silhouette_px(camera, pose, elements, margin)
+            b = reference.full_silhouette_px(camera, pose, elements, margin)
+            assert sum(b.values()) > 1.2 * camera.width * camera.height  # well beyond the frame
             for element in elements:
                 slack = 0.002 * b[element] + 2
                 if camera.model == "OPENCV":  # its rays reach past the canvas: every pixel counts
@@ -173,8 +185,8 @@ def test_an_evicted_cameras_arrays_are_not_reused_while_a_render_still_holds_the
     np.testing.assert_array_equal(held.grid, before)
 
 
-@pytest.mark.parametrize("margin_px", [(16, 8), (640, 480), (13, 5)])  # whole tiles (the image's tables reused), not
-def test_a_canvas_whose_margins_are_whole_tiles_reuses_the_images_tables_and_bounds_every_ray(margin_px):
+@pytest.mark.parametrize("margin_px", [(16, 8), (640, 480), (13, 5), (3, 0)])  # whole tiles or not
+def test_a_canvas_widened_to_whole_tiles_reuses_the_images_tables_and_marks_the_asked_pixels_only(margin_px):
     camera = Camera("OPENCV", 640, 480, np.array([480.0, 482.0, 321.0, 243.0, -0.28, 0.06, 0.001, -0.0008]))
     image = image_rays(camera)
     rays = margin_rays(camera, margin_px, image)
@@ -185,10 +197,35 @@ def test_a_canvas_whose_margins_are_whole_tiles_reuses_the_images_tables_and_bou
     rows, cols = np.arange(canvas.canvas_h)[:, None], np.arange(canvas.canvas_w)[None, :]
     bit = ((rows % TILE) * TILE + cols % TILE).astype(np.uint64)
     valid = ((rays.tiles.valid[rows // TILE, cols // TILE] >> bit) & np.uint64(1)).astype(bool)
-    np.testing.assert_array_equal(valid, np.isfinite(xy).all(axis=2))
+    np.testing.assert_array_equal(valid, np.isfinite(xy).all(axis=2) & _asked(rays, margin_px))
+    assert valid.sum() == np.isfinite(xy).all(axis=2)[_asked(rays, margin_px)].sum() > 0
     box = boxes[rows // TILE, cols // TILE]
     inside = (box[..., 0] <= xy[..., 0]) & (xy[..., 0] <= box[..., 1]) & (box[..., 2] <= xy[..., 1]) & (
         xy[..., 1] <= box[..., 3])
     assert inside[valid].all()
-    whole = margin_px[0] % TILE == 0 and margin_px[1] % TILE == 0
-    assert (rays.tiles.deviation is image.tiles.deviation) == whole
+    assert canvas.mx % TILE == 0 and canvas.my % TILE == 0 and canvas.mx - TILE < margin_px[0] <= canvas.mx
+    assert rays.tiles.deviation is image.tiles.deviation
+
+
+def test_an_array_two_tables_share_is_not_handed_out_while_one_of_them_lives():
+    """An array dropped from the full pool, then retired again through a second table that shares it
+    (a canvas shares its image's grid) while a render still holds that table, stays that table's."""
+    from bimlabel_core.render.ray_tables import ArrayPool, Canvas, TileTable, _Rays
+
+    def table(array):
+        tiles = TileTable(np.zeros((1, 4)), np.zeros((1, 4), np.int64), np.zeros((1, 1, 4), np.float32),
+                          np.zeros((1, 1), np.uint64), np.zeros((1, 1, 2), np.float32), 0, 0)
+        return _Rays(Canvas(0, 1.0, 1.0, 0.0, 0.0, 0, 0, 1, 1, 1, 1), array, np.zeros((1, 1, 2)), tiles)
+
+    shared, other = np.zeros(1 << 16), np.zeros(1 << 16)
+    pool = ArrayPool()
+    pool.KEPT_BYTES = shared.nbytes + 1  # room for one array
+    image, canvas, later = pool.register(table(shared)), pool.register(table(shared)), pool.register(table(other))
+    pool.retire(image)
+    del image
+    pool.retire(later)  # `other` goes in front: `shared` is dropped from the full pool
+    del later
+    pool.retire(canvas)  # `shared` comes back through the canvas, which a render still holds
+    assert pool.take(shared.shape, shared.dtype) is not shared
+    del canvas
+    assert pool.take(shared.shape, shared.dtype) is shared  # once no table holds it, it is reused
