@@ -146,7 +146,7 @@ class NumbaRenderer:
     def full_silhouette_px(self, camera: Camera, cam_from_world: npt.ArrayLike, elements: list[int],
                            margin: float = DEFAULT_AMODAL_MARGIN) -> dict[int, int]:
         check_renderable(camera)
-        rays = self._camera_rays(camera, canvas_margin_px(camera, margin))
+        margin_px = canvas_margin_px(camera, margin)
         tri, bbox = self._triangles(cam_from_world)
         wanted = [e for e in sorted(set(int(e) for e in elements)) if e in self.ranges]
         spans = np.array([self.ranges[e] for e in wanted], np.int64).reshape(-1, 2)
@@ -155,7 +155,12 @@ class NumbaRenderer:
             tri, bbox = tri[picked], bbox[picked]
             ends = np.cumsum(spans[:, 1] - spans[:, 0])
             spans = np.stack([ends - (spans[:, 1] - spans[:, 0]), ends], axis=1)
-        faces = PhotoFaces(tri, bbox, _tile_ranges(bbox, rays.tiles))
+        rays = self.camera_tables.canvas(camera, margin_px, _union_box(bbox))
+        ranges = _tile_ranges(bbox, rays.tiles)
+        if rays.window is not None and _reaches_window_edge(ranges, rays):
+            rays = self.camera_tables.whole_canvas(camera, margin_px)  # a face may reach beyond the window
+            ranges = _tile_ranges(bbox, rays.tiles)
+        faces = PhotoFaces(tri, bbox, ranges)
         face_slot = np.repeat(np.arange(len(spans), dtype=np.int64), spans[:, 1] - spans[:, 0])
         band_start, band_faces = bin_faces(np.arange(len(face_slot), dtype=np.int64), faces.tile_ranges,
                                            rays.tiles_h, min(self.bands, rays.tiles_h))
@@ -164,6 +169,29 @@ class NumbaRenderer:
         out = {int(e): 0 for e in elements}
         out.update({e: int(c) for e, c in zip(wanted, counts, strict=True)})
         return out
+
+
+def _union_box(bbox: np.ndarray) -> np.ndarray:
+    """The normalised-plane box (xmin, xmax, ymin, ymax) of faces' boxes (_setup_triangles; empty boxes
+    left out; xmin > xmax when all are)."""
+    seen = bbox[:, 0] <= bbox[:, 1]
+    if not seen.any():
+        return np.array([np.inf, -np.inf, np.inf, -np.inf])
+    kept = bbox[seen]
+    return np.array([kept[:, 0].min(), kept[:, 1].max(), kept[:, 2].min(), kept[:, 3].max()])
+
+
+def _reaches_window_edge(ranges: np.ndarray, rays: _Rays) -> bool:
+    """Whether a face's tile range (_tile_ranges) on a window of a canvas (_Rays.window) reaches an edge
+    of the window that is not the canvas's: the face may then have pixels beyond it (the tiles a face's
+    box meets are connected where the lens model's rays are)."""
+    ti0, ti1, tj0, tj1 = rays.window
+    tiles_h, tiles_w = rays.tiles.valid.shape
+    hit = ranges[:, 1] > ranges[:, 0]
+    r0, r1, c0, c1 = ranges[hit, 0], ranges[hit, 1], ranges[hit, 2], ranges[hit, 3]
+    full_h, full_w = rays.whole_tiles
+    return bool((ti0 > 0 and (r0 == 0).any()) or (ti1 < full_h and (r1 == tiles_h).any())
+                or (tj0 > 0 and (c0 == 0).any()) or (tj1 < full_w and (c1 == tiles_w).any()))
 
 
 def closed_solids(vertices: np.ndarray, faces: np.ndarray, face_element: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

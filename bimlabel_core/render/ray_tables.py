@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import threading
 import weakref
+from collections import OrderedDict
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -117,14 +118,20 @@ class _Rays:
     NaN where a pixel has none ((1, 1, 2) zeros for an undistorted one); corners: (tiles_h + 1,
     tiles_w + 1, 2) float64 rays at the canvas tile corners, for the pixels outside the image of a
     distorted camera ((1, 1, 2) zeros without a margin or distortion); tiles: the TileTable; exact_tiles:
-    how many tiles of the image had their rays solved pixel by pixel.
+    how many tiles of the image had their rays solved pixel by pixel; window: the tiles (ti0, ti1, tj0,
+    tj1) of the whole canvas these tables are a part of (margin_rays), None for the whole canvas, of
+    whole_tiles (tiles_h, tiles_w).
     """
 
     def __init__(self, canvas: Canvas, grid: np.ndarray, corners: np.ndarray, tiles: TileTable,
-                 exact_tiles: int = 0):
+                 exact_tiles: int = 0, window: tuple[int, int, int, int] | None = None,
+                 whole_tiles: tuple[int, int] | None = None):
         self.canvas, self.grid, self.corners, self.tiles = canvas, grid, corners, tiles
         self.tiles_h = -(-canvas.canvas_h // TILE)
         self.exact_tiles = exact_tiles
+        self.window = window
+        self.whole_tiles = whole_tiles or tiles.valid.shape
+        """(tiles_h, tiles_w) of the whole canvas."""
 
 
 def image_rays(camera: Camera, take: Callable[[tuple, type], np.ndarray] = np.empty) -> _Rays:
@@ -158,61 +165,169 @@ def image_rays(camera: Camera, take: Callable[[tuple, type], np.ndarray] = np.em
 
 
 def margin_rays(camera: Camera, margin_px: tuple[int, int], image: _Rays,
-                take: Callable[[tuple, type], np.ndarray] = np.empty) -> _Rays:
+                take: Callable[[tuple, type], np.ndarray] = np.empty,
+                window: tuple[int, int, int, int] | None = None) -> _Rays:
     """The tables of camera's image widened by margin_px (mx, my) pixels on each side; `image` is the
     camera's image_rays (its grid and, for a distorted camera, its tile tables are reused); take: as
     image_rays'. A distorted camera's canvas is widened further, to whole tiles (Canvas.mx, .my), its
-    extra pixels without a bit in TileTable.valid."""
+    extra pixels without a bit in TileTable.valid.
+
+    window: (ti0, ti1, tj0, tj1), only those tiles of that canvas (canvas_window): a canvas whose pixel
+    (r, c) is the whole canvas's (r + TILE ti0, c + TILE tj0), with the same rays, boxes and masks, so a
+    full silhouette counts the same pixels on it as on the whole canvas where its faces lie within it."""
     mx, my = (int(m) for m in margin_px)
     height, width = camera.height, camera.width
-    canvas_w, canvas_h = width + 2 * mx, height + 2 * my
+    ox, oy, full_h, full_w = _canvas_layout(camera, (mx, my))
+    tiles_h, tiles_w = -(-full_h // TILE), -(-full_w // TILE)
+    ti0, ti1, tj0, tj1 = (0, tiles_h, 0, tiles_w) if window is None else (int(k) for k in window)
+    if not (0 <= ti0 < ti1 <= tiles_h and 0 <= tj0 < tj1 <= tiles_w):
+        raise ValueError(f"margin_rays: window {window} is not within the canvas's {tiles_h} x {tiles_w} tiles")
+    r0, c0 = ti0 * TILE, tj0 * TILE
+    canvas_h, canvas_w = min(ti1 * TILE, full_h) - r0, min(tj1 * TILE, full_w) - c0
+    kind = PINHOLE_RAYS if camera.is_pinhole else TABULATED_RAYS
+    intrinsics = _pinhole(camera) if camera.is_pinhole else (0.0, 0.0, 0.0, 0.0)
+    canvas = Canvas(kind, *intrinsics, ox - c0, oy - r0, height, width, canvas_h, canvas_w)
     zeros2, zeros4 = np.zeros((1, 1, 2), np.float32), np.zeros((1, 1, 4), np.float32)
+    nodes, level_info, bounds = _pyramid(ti1 - ti0, tj1 - tj0, take)
+    valid = take(bounds.shape[:2], np.uint64)
     if camera.is_pinhole:
-        tj_first = -(-mx // TILE)
-        tj_end = max(tj_first, (mx + width) // TILE)
-        canvas = Canvas(PINHOLE_RAYS, *_pinhole(camera), mx, my, height, width, canvas_h, canvas_w)
-        nodes, level_info, bounds = _pyramid(-(-canvas_h // TILE), -(-canvas_w // TILE), take)
-        valid = take(bounds.shape[:2], np.uint64)
+        tj_first = -(-canvas.mx // TILE)
+        tj_end = max(tj_first, (canvas.mx + width) // TILE)
         _affine_tile_bounds(canvas, bounds, valid)
         _pyramid_levels(nodes, level_info)
         tiles = TileTable(nodes, level_info, zeros4, valid, zeros2, tj_first, tj_end)
-        return _Rays(canvas, zeros2, np.zeros((1, 1, 2)), tiles)
+        return _Rays(canvas, zeros2, np.zeros((1, 1, 2)), tiles, window=window, whole_tiles=(tiles_h, tiles_w))
     # the canvas is widened to whole tiles, so that its tiles over the image are the image's (their
     # boxes, masks and row deviations reused); the pixels beyond the margins asked for have no bit in
     # `valid`, so they are never drawn or counted
-    wx, wy = -(-mx // TILE) * TILE, -(-my // TILE) * TILE
-    canvas = Canvas(TABULATED_RAYS, 0.0, 0.0, 0.0, 0.0, wx, wy, height, width, height + 2 * wy, width + 2 * wx)
-    corners = _margin_corners(camera, canvas, take)
+    corners = _margin_corners(camera, (ox, oy, full_h, full_w), (ti0, ti1, tj0, tj1), take)
     image_bounds = image.tiles.nodes[:image.tiles.valid.size].reshape(*image.tiles.valid.shape, 4)
-    nodes, level_info, bounds = _pyramid(-(-canvas.canvas_h // TILE), -(-canvas.canvas_w // TILE), take)
-    valid = take(bounds.shape[:2], np.uint64)
-    window = np.array([wy - my, wy + height + my, wx - mx, wx + width + mx], np.int64)
-    _canvas_tile_bounds(canvas, image.grid, corners, image_bounds, image.tiles.valid, window, bounds, valid)
+    asked = np.array([oy - my - r0, oy + height + my - r0, ox - mx - c0, ox + width + mx - c0], np.int64)
+    _canvas_tile_bounds(canvas, image.grid, corners, image_bounds, image.tiles.valid, asked, bounds, valid)
     _pyramid_levels(nodes, level_info)
-    tiles = TileTable(nodes, level_info, zeros4, valid, image.tiles.deviation, wx // TILE, (wx + width) // TILE)
-    return _Rays(canvas, image.grid, corners, tiles)
+    tiles = TileTable(nodes, level_info, zeros4, valid, image.tiles.deviation, canvas.mx // TILE,
+                      (canvas.mx + width) // TILE)
+    return _Rays(canvas, image.grid, corners, tiles, window=window, whole_tiles=(tiles_h, tiles_w))
+
+
+def _canvas_layout(camera: Camera, margin_px: tuple[int, int]) -> tuple[int, int, int, int]:
+    """(mx, my, canvas_h, canvas_w) of the whole canvas of camera's image widened by margin_px: the
+    margins asked for, a distorted camera's widened to whole tiles (margin_rays)."""
+    mx, my = (int(m) for m in margin_px)
+    if not camera.is_pinhole:
+        mx, my = -(-mx // TILE) * TILE, -(-my // TILE) * TILE
+    return mx, my, camera.height + 2 * my, camera.width + 2 * mx
+
+
+WINDOW_STEP = 16
+"""Tiles per side of the coarse cells by which canvas_window bounds where a canvas's rays lie."""
+WINDOW_SHARE = 0.85
+"""canvas_window gives None (the whole canvas) for a window of more than this share of the canvas's tiles."""
+
+
+def canvas_window(camera: Camera, margin_px: tuple[int, int], face_box: npt.ArrayLike
+                  ) -> tuple[int, int, int, int] | None:
+    """The tiles (ti0, ti1, tj0, tj1) of the canvas of margin_rays(camera, margin_px) beyond which no
+    ray meets face_box (xmin, xmax, ymin, ymax, normalised plane): those of the coarse cells (WINDOW_STEP
+    tiles a side) whose rays may meet it, and one cell more on every side; None when that is more than
+    WINDOW_SHARE of the canvas (the whole canvas is built and kept instead).
+
+    A cell's rays are bounded by the box of the exact rays at the 4 x 4 cell corners around it, widened
+    by half its size on every side (the lens models' maps are smooth on that scale; the tables' rays lie
+    within 1e-6 of them), by its whole size where some of those corners have no ray (the rim of a lens
+    model's rays); a cell none of whose corners has a ray has none. full_silhouette_px builds the whole
+    canvas after all where a face's tiles reach the window's edge."""
+    ox, oy, full_h, full_w = _canvas_layout(camera, margin_px)
+    tiles_h, tiles_w = -(-full_h // TILE), -(-full_w // TILE)
+    x0, x1, y0, y1 = (float(v) for v in np.asarray(face_box, np.float64))
+    if not (x0 <= x1 and y0 <= y1):
+        return None
+    cells_h, cells_w = -(-tiles_h // WINDOW_STEP), -(-tiles_w // WINDOW_STEP)
+    step = WINDOW_STEP * TILE
+    nodes = grid_rays(camera, np.arange(-1, cells_w + 2) * step - ox + 0.5,
+                      np.arange(-1, cells_h + 2) * step - oy + 0.5)
+    lo, hi = _stencil_range(nodes, np.fmin), _stencil_range(nodes, np.fmax)  # NaN only where no node has a ray
+    partial = _stencil_range(np.isnan(nodes).astype(np.float64), np.maximum).max(axis=2) > 0
+    with np.errstate(invalid="ignore"):
+        grow = np.where(partial[..., None], 1.0, 0.5) * (hi - lo) + MARGIN_TOLERANCE
+        lo, hi = lo - grow, hi + grow
+        meets = ((lo[..., 0] <= x1) & (hi[..., 0] >= x0) & (lo[..., 1] <= y1) & (hi[..., 1] >= y0))
+    rows, cols = np.nonzero(meets.any(axis=1))[0], np.nonzero(meets.any(axis=0))[0]
+    if not len(rows):
+        return None
+    ti0, ti1 = max(rows[0] - 1, 0) * WINDOW_STEP, min((rows[-1] + 2) * WINDOW_STEP, tiles_h)
+    tj0, tj1 = max(cols[0] - 1, 0) * WINDOW_STEP, min((cols[-1] + 2) * WINDOW_STEP, tiles_w)
+    if (ti1 - ti0) * (tj1 - tj0) > WINDOW_SHARE * tiles_h * tiles_w:
+        return None
+    return int(ti0), int(ti1), int(tj0), int(tj1)
+
+
+def _stencil_range(nodes: np.ndarray, pick: np.ufunc) -> np.ndarray:
+    """(h - 3, w - 3, 2): pick (a binary ufunc such as np.fmin) over each 4 x 4 block of nodes (h, w, 2)."""
+    rows = pick(pick(nodes[:-3], nodes[1:-2]), pick(nodes[2:-1], nodes[3:]))
+    return pick(pick(rows[:, :-3], rows[:, 1:-2]), pick(rows[:, 2:-1], rows[:, 3:]))
 
 
 class CameraTables:
     """The ray tables the numba backend keeps per camera, each built once and kept while among the
-    CameraCache's most recently used: a camera's image tables (image_rays), and per full-silhouette
-    margin those of the widened canvas (margin_rays). About 450 MB for a 20 MP distorted camera, built in
-    a fraction of a second. They depend on the camera alone (cameras equal to the last bit share them),
-    so renderers of several scenes may share one."""
+    CameraCache's most recently used: a camera's image tables (image_rays, about 235 MB for a 20 MP
+    distorted camera), and per full-silhouette margin those of the widened canvas (margin_rays, about
+    190 MB more at a margin of 1.0). They depend on the camera alone (cameras equal to the last bit
+    share them), so renderers of several scenes may share one. Each cache keeps at most KEPT_BYTES.
+
+    A camera's first full silhouette at a margin builds only the part of the canvas its faces can reach
+    (canvas_window), not kept: with a camera of its own per photo (COLMAP's default) it is never asked
+    for again. From the second on, the whole canvas is built and kept."""
+
+    KEPT_BYTES = 512 << 20
+    """Memory each of the two caches (image tables, margin tables) may hold, bytes: two 20 MP cameras."""
+    SEEN = 256
+    """(camera, margin) pairs remembered as asked for once (so that the next ask builds the whole canvas)."""
 
     def __init__(self) -> None:
         self._pool = ArrayPool()
-        self._images = CameraCache(evicted=self._pool.retire)
-        self._margins = CameraCache(evicted=self._pool.retire)
+        self._images = CameraCache(evicted=self._pool.retire, max_bytes=self.KEPT_BYTES, size_of=_own_bytes)
+        self._margins = CameraCache(evicted=self._pool.retire, max_bytes=self.KEPT_BYTES, size_of=_own_bytes)
+        self._seen: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()
 
-    def canvas(self, camera: Camera, margin_px: tuple[int, int]) -> _Rays:
-        """The tables of camera's image widened by margin_px (mx, my) pixels on each side."""
-        pool = self._pool
-        image = self._images.get(camera, lambda: pool.register(image_rays(camera, pool.take)))
-        if tuple(margin_px) == (0, 0):
+    def canvas(self, camera: Camera, margin_px: tuple[int, int], face_box: npt.ArrayLike | None = None) -> _Rays:
+        """The tables of camera's image widened by margin_px (mx, my) pixels on each side. face_box: the
+        normalised-plane box (xmin, xmax, ymin, ymax) of the faces to be drawn, by which a camera's first
+        canvas at this margin may be only a window of it (_Rays.window; see the class docstring)."""
+        image = self._image(camera)
+        margin_px = tuple(int(m) for m in margin_px)
+        if margin_px == (0, 0):
             return image
-        return self._margins.get((camera, tuple(margin_px)),
+        kept = self._margins.peek((camera, margin_px))
+        if kept is not None:
+            return kept
+        if face_box is not None and self._first_ask((camera, margin_px)):
+            window = canvas_window(camera, margin_px, face_box)
+            if window is not None:
+                return margin_rays(camera, margin_px, image, np.empty, window)
+        return self.whole_canvas(camera, margin_px)
+
+    def whole_canvas(self, camera: Camera, margin_px: tuple[int, int]) -> _Rays:
+        """The tables of the whole widened canvas, built once and kept."""
+        pool, image = self._pool, self._image(camera)
+        margin_px = tuple(int(m) for m in margin_px)
+        return self._margins.get((camera, margin_px),
                                  lambda: pool.register(margin_rays(camera, margin_px, image, pool.take)))
+
+    def _image(self, camera: Camera) -> _Rays:
+        pool = self._pool
+        return self._images.get(camera, lambda: pool.register(image_rays(camera, pool.take)))
+
+    def _first_ask(self, key) -> bool:
+        with self._lock:
+            if key in self._seen:
+                self._seen.move_to_end(key)
+                return False
+            self._seen[key] = True
+            while len(self._seen) > self.SEEN:
+                self._seen.popitem(last=False)
+            return True
 
     def clear(self) -> None:
         """Drop every camera's tables and the arrays kept for reuse (the next photo of a camera builds
@@ -220,10 +335,24 @@ class CameraTables:
         self._images.clear()
         self._margins.clear()
         self._pool.clear()
+        with self._lock:
+            self._seen.clear()
 
     def __len__(self) -> int:
         """Canvases whose tables are kept."""
         return len(self._images) + len(self._margins)
+
+    @property
+    def bytes_kept(self) -> int:
+        """Memory of the tables kept (not of the arrays kept for reuse), bytes."""
+        return self._images.bytes_kept + self._margins.bytes_kept
+
+
+def _own_bytes(rays: _Rays) -> int:
+    """Memory of a table's own large arrays (a margin table's grid and row deviations are its image's)."""
+    margin = rays.canvas.canvas_h != rays.canvas.height or rays.canvas.canvas_w != rays.canvas.width
+    shared = (rays.grid, rays.tiles.deviation) if margin else ()
+    return sum(a.nbytes for a in _arrays_of(rays) if not any(a is b for b in shared))
 
 
 class ArrayPool:
@@ -233,8 +362,8 @@ class ArrayPool:
     only once all of them are gone (a renderer still drawing with evicted tables keeps them alive). At
     most KEPT_BYTES are kept, the most recently retired first."""
 
-    KEPT_BYTES = 1 << 30
-    """Memory the pool may hold, bytes (the tables of about two 20 MP cameras)."""
+    KEPT_BYTES = 512 << 20
+    """Memory the pool may hold, bytes (the image tables of about two 20 MP distorted cameras)."""
 
     def __init__(self) -> None:
         self._free: list[np.ndarray] = []
@@ -306,21 +435,29 @@ def _exact_tile_rays(camera: Camera, slot: np.ndarray, height: int, width: int) 
     return out
 
 
-def _margin_corners(camera: Camera, canvas: Canvas, take: Callable[[tuple, type], np.ndarray]) -> np.ndarray:
-    """(tiles_h + 1, tiles_w + 1, 2) float64 rays at the canvas tile corners (image pixel positions
-    (TILE j - mx + 0.5, TILE i - my + 0.5)): bicubic between exact nodes every MARGIN_STEP tiles where
-    that is within MARGIN_TOLERANCE, solved exactly elsewhere, NaN deep in a region without rays."""
-    tiles_h, tiles_w = -(-canvas.canvas_h // TILE), -(-canvas.canvas_w // TILE)
+def _margin_corners(camera: Camera, layout: tuple[int, int, int, int], window: tuple[int, int, int, int],
+                    take: Callable[[tuple, type], np.ndarray]) -> np.ndarray:
+    """(ti1 - ti0 + 1, tj1 - tj0 + 1, 2) float64 rays at the tile corners of window (ti0, ti1, tj0, tj1)
+    of the canvas of `layout` (_canvas_layout: mx, my, canvas_h, canvas_w; corner (i, j) at image pixel
+    position (TILE j - mx + 0.5, TILE i - my + 0.5)): bicubic between exact nodes every MARGIN_STEP tiles
+    of the whole canvas where that is within MARGIN_TOLERANCE, solved exactly elsewhere, NaN deep in a
+    region without rays. A window's corners are the whole canvas's, bit for bit."""
+    ox, oy, canvas_h, canvas_w = layout
+    ti0, ti1, tj0, tj1 = window
+    tiles_h, tiles_w = -(-canvas_h // TILE), -(-canvas_w // TILE)
     step = MARGIN_STEP * TILE
     cells_h, cells_w = -(-tiles_h // MARGIN_STEP), -(-tiles_w // MARGIN_STEP)
-    lattice = grid_rays(camera, np.arange(-2, cells_w + 3) * step - canvas.mx + 0.5,
-                        np.arange(-2, cells_h + 3) * step - canvas.my + 0.5)
-    slot = _lattice_slots(lattice, cells_h, cells_w, MARGIN_TOLERANCE)
-    corners = take((tiles_h + 1, tiles_w + 1, 2), np.float64)
-    _corners_from_lattice(lattice, slot, corners)
+    ci0, ci1 = min(ti0 // MARGIN_STEP, cells_h - 1), min(ti1 // MARGIN_STEP, cells_h - 1)
+    cj0, cj1 = min(tj0 // MARGIN_STEP, cells_w - 1), min(tj1 // MARGIN_STEP, cells_w - 1)
+    lattice = grid_rays(camera, np.arange(cj0 - 2, cj1 + 4) * step - ox + 0.5,
+                        np.arange(ci0 - 2, ci1 + 4) * step - oy + 0.5)
+    slot = _lattice_slots(lattice, ci1 - ci0 + 1, cj1 - cj0 + 1, MARGIN_TOLERANCE)
+    corners = take((ti1 - ti0 + 1, tj1 - tj0 + 1, 2), np.float64)
+    cells = np.array([ti0, tj0, ci0, cj0, cells_h, cells_w], np.int64)
+    _corners_from_lattice(lattice, slot, corners, cells)
     if slot.max(initial=-1) >= 0:
-        i, j = np.nonzero(_corner_cells(slot, tiles_h, tiles_w) >= 0)
-        points = np.stack([j * TILE - canvas.mx + 0.5, i * TILE - canvas.my + 0.5], axis=1).astype(np.float64)
+        i, j = np.nonzero(_corner_cells(slot, corners.shape[0], corners.shape[1], cells) >= 0)
+        points = np.stack([(j + tj0) * TILE - ox + 0.5, (i + ti0) * TILE - oy + 0.5], axis=1).astype(np.float64)
         corners[i, j] = cam_from_img(camera, points)
     return corners
 
@@ -475,10 +612,12 @@ def _fill_image(lattice, slot, exact, bounds, grid, rows, valid, deviation):
                             w0, w1, w2, w3 = weights[u, 0], weights[u, 1], weights[u, 2], weights[u, 3]
                             x = np.float32(w0 * q0x + w1 * q1x + w2 * q2x + w3 * q3x)
                             y = np.float32(w0 * q0y + w1 * q1y + w2 * q2y + w3 * q3y)
-                            xs[u], ys[u] = x, y
                             grid[r, tj * TILE + u, 0], grid[r, tj * TILE + u, 1] = x, y
                             rx0, rx1, ry0, ry1 = min(rx0, x), max(rx1, x), min(ry0, y), max(ry1, y)
                         bits |= ((np.uint64(1) << np.uint64(n)) - np.uint64(1)) << np.uint64(a * TILE)
+                        if tj < whole_w:
+                            deviation[r, tj, 0] = _up32(_cubic_chord_bound(q0x, q1x, q2x, q3x, rx0, rx1))
+                            deviation[r, tj, 1] = _up32(_cubic_chord_bound(q0y, q1y, q2y, q3y, ry0, ry1))
                     else:
                         for u in range(n):  # the exact rays, or none (NO_RAYS)
                             if s >= 0:
@@ -491,7 +630,7 @@ def _fill_image(lattice, slot, exact, bounds, grid, rows, valid, deviation):
                             if np.isfinite(x) and np.isfinite(y):
                                 rx0, rx1, ry0, ry1 = min(rx0, x), max(rx1, x), min(ry0, y), max(ry1, y)
                                 bits |= np.uint64(1) << np.uint64(a * TILE + u)
-                    if tj < whole_w:  # a whole tile column (n == TILE)
+                    if s != INTERPOLATED and tj < whole_w:  # a whole tile column (n == TILE)
                         dx, dy = (xs[TILE - 1] - xs[0]) / (TILE - 1), (ys[TILE - 1] - ys[0]) / (TILE - 1)
                         ex, ey = 0.0, 0.0
                         for u in range(1, TILE - 1):
@@ -508,6 +647,20 @@ def _fill_image(lattice, slot, exact, bounds, grid, rows, valid, deviation):
                 rows[r, tj, 3] = _up32(ry1)
             valid[ti, tj] = bits
             bounds[ti, tj, 0], bounds[ti, tj, 1], bounds[ti, tj, 2], bounds[ti, tj, 3] = x0, x1, y0, y1
+
+
+@numba.njit(cache=True, inline="always")
+def _cubic_chord_bound(q0, q1, q2, q3, lo, hi):
+    """A bound on how far the float32 rays of a row of TILE pixels stray from the line between its end
+    rays, where they are the cubic p through the lattice values q0 .. q3 at t = -1, 0, 1, 2 at the pixels
+    t = u / TILE (u = 0 .. TILE - 1; lo, hi: the row's least and largest float32 value): a line's error
+    over [0, h], h = (TILE - 1) / TILE, is at most h^2 / 8 max |p''|, p''(t) = d2 + t d3 (the lattice's
+    second and third differences), plus the float32 rounding of the row's values and of its ends."""
+    d2 = q2 - 2.0 * q1 + q0
+    d3 = q3 - 3.0 * q2 + 3.0 * q1 - q0
+    h = (TILE - 1) / TILE
+    curvature = max(abs(d2), abs(d2 + h * d3))
+    return h * h / 8.0 * curvature + 2.0 ** -22 * max(abs(lo), abs(hi))
 
 
 @numba.njit(cache=True, inline="always")
@@ -536,38 +689,42 @@ def _column(lattice, ti, j, wv, k):
 
 
 @numba.njit(cache=True, parallel=True)
-def _corners_from_lattice(lattice, slot, corners):
-    """Into corners (tiles_h + 1, tiles_w + 1, 2): the tile-corner rays, bicubic in the lattice cells
-    (MARGIN_STEP tiles each) without a slot; NaN in the cells with one (solved exactly by the caller:
-    _corner_cells) and in the cells without rays. Corner i lies in cell min(i // MARGIN_STEP, cells - 1)."""
-    cells_h, cells_w = slot.shape
-    tiles_h, tiles_w = corners.shape[0] - 1, corners.shape[1] - 1
+def _corners_from_lattice(lattice, slot, corners, cells):
+    """Into corners (rows, cols, 2), the corners from (i0, j0) on of a canvas's tile corners: their rays,
+    bicubic in the lattice cells (MARGIN_STEP tiles each) without a slot; NaN in the cells with one
+    (solved exactly by the caller: _corner_cells) and in the cells without rays. cells: (i0, j0, ci0,
+    cj0, cells_h, cells_w), the lattice and slot starting at the whole canvas's cell (ci0, cj0) of
+    cells_h x cells_w; corner i lies in cell min(i // MARGIN_STEP, cells_h - 1)."""
+    i0, j0, ci0, cj0, cells_h, cells_w = cells[0], cells[1], cells[2], cells[3], cells[4], cells[5]
+    n_cols = lattice.shape[1]
     weights = np.empty((MARGIN_STEP + 1, 4))
     for u in range(MARGIN_STEP + 1):
         weights[u, 0], weights[u, 1], weights[u, 2], weights[u, 3] = _lagrange(u / MARGIN_STEP)
-    for i in numba.prange(tiles_h + 1):
-        ci = min(i // MARGIN_STEP, cells_h - 1)
-        wv = weights[i - ci * MARGIN_STEP]
-        column = np.empty((cells_w + 5, 2))  # every lattice column interpolated down to corner row i
-        for j in range(cells_w + 5):
+    for i in numba.prange(corners.shape[0]):
+        ci = min((i0 + i) // MARGIN_STEP, cells_h - 1)
+        wv = weights[i0 + i - ci * MARGIN_STEP]
+        column = np.empty((n_cols, 2))  # every lattice column interpolated down to corner row i
+        for j in range(n_cols):
             for k in range(2):
-                column[j, k] = _column(lattice, ci, j - 1, wv, k)
-        for j in range(tiles_w + 1):
-            cj = min(j // MARGIN_STEP, cells_w - 1)
-            if slot[ci, cj] < 0:
-                wu = weights[j - cj * MARGIN_STEP]
+                column[j, k] = _column(lattice, ci - ci0, j - 1, wv, k)
+        for j in range(corners.shape[1]):
+            cj = min((j0 + j) // MARGIN_STEP, cells_w - 1)
+            lj = cj - cj0
+            if slot[ci - ci0, lj] < 0:
+                wu = weights[j0 + j - cj * MARGIN_STEP]
                 for k in range(2):
-                    corners[i, j, k] = (wu[0] * column[cj + 1, k] + wu[1] * column[cj + 2, k]
-                                        + wu[2] * column[cj + 3, k] + wu[3] * column[cj + 4, k])
+                    corners[i, j, k] = (wu[0] * column[lj + 1, k] + wu[1] * column[lj + 2, k]
+                                        + wu[2] * column[lj + 3, k] + wu[3] * column[lj + 4, k])
             else:
                 corners[i, j, 0], corners[i, j, 1] = np.nan, np.nan
 
 
-def _corner_cells(slot: np.ndarray, tiles_h: int, tiles_w: int) -> np.ndarray:
-    """(tiles_h + 1, tiles_w + 1) the slot of the lattice cell each tile corner lies in (negative: none)."""
-    cells_h, cells_w = slot.shape
-    ci = np.minimum(np.arange(tiles_h + 1) // MARGIN_STEP, cells_h - 1)
-    cj = np.minimum(np.arange(tiles_w + 1) // MARGIN_STEP, cells_w - 1)
+def _corner_cells(slot: np.ndarray, rows: int, cols: int, cells: np.ndarray) -> np.ndarray:
+    """(rows, cols) the slot of the lattice cell each tile corner from (i0, j0) on lies in (negative:
+    none); cells as _corners_from_lattice's."""
+    i0, j0, ci0, cj0, cells_h, cells_w = (int(c) for c in cells)
+    ci = np.minimum((i0 + np.arange(rows)) // MARGIN_STEP, cells_h - 1) - ci0
+    cj = np.minimum((j0 + np.arange(cols)) // MARGIN_STEP, cells_w - 1) - cj0
     return slot[ci[:, None], cj[None, :]]
 
 

@@ -25,7 +25,8 @@ def test_each_renderer_keeps_its_own_camera_tables(tmp_path):
     first, second = NumbaRenderer(scene), NumbaRenderer(scene)
     first.render(CAMERAS[1], POSE)
     assert len(first.camera_tables) == 1 and len(second.camera_tables) == 0
-    first.full_silhouette_px(CAMERAS[1], POSE, [0, 1])
+    for _ in range(2):  # a camera's first full silhouette may be counted on a window of the canvas, not kept
+        first.full_silhouette_px(CAMERAS[1], POSE, [0, 1])
     assert len(first.camera_tables) == 2  # the image, and the image with a full-silhouette margin
 
 

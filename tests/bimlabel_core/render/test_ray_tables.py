@@ -6,11 +6,14 @@ import pytest
 
 from bimlabel_core.bim.ifc_model import read_models
 from bimlabel_core.cameras.camera_models import Camera, cam_from_img, pixel_grid_rays
+from bimlabel_core.render import ray_tables
 from bimlabel_core.render.base import Scene, canvas_margin_px, get_renderer
 from bimlabel_core.render.ray_tables import (
     MARGIN_TOLERANCE,
+    PINHOLE_RAYS,
     TILE,
     CameraTables,
+    canvas_window,
     image_rays,
     margin_rays,
 )
@@ -34,6 +37,7 @@ LENSES = [
     Camera("DIVISION", W, H, np.array([500.0, 500.0, 322.0, 242.0, -0.1])),
     Camera("EUCM", W, H, np.array([300.0, 300.0, 322.0, 242.0, 0.6, 1.1])),
 ]
+PINHOLE = Camera("PINHOLE", W, H, np.array([500.0, 502.0, 322.5, 241.5]))
 
 
 @pytest.mark.parametrize("camera", LENSES, ids=lambda c: c.model)
@@ -80,10 +84,14 @@ def _asked(rays, margin_px: tuple[int, int]) -> np.ndarray:
 
 def _canvas_rays(rays) -> np.ndarray:
     """Every canvas pixel's ray as the kernels read it: the image grid over the image, bilinear between
-    the tile corners outside it."""
+    the tile corners outside it; an undistorted camera's affine in the pixel."""
     canvas = rays.canvas
     r = np.arange(canvas.canvas_h)[:, None]
     c = np.arange(canvas.canvas_w)[None, :]
+    if canvas.kind == PINHOLE_RAYS:
+        x = np.broadcast_to((c - canvas.mx + 0.5 - canvas.cx) / canvas.fx, (canvas.canvas_h, canvas.canvas_w))
+        y = np.broadcast_to((r - canvas.my + 0.5 - canvas.cy) / canvas.fy, (canvas.canvas_h, canvas.canvas_w))
+        return np.stack([x, y], axis=2)
     ir, ic = r - canvas.my, c - canvas.mx
     i, j = r // TILE, c // TILE
     a, b = ((r - i * TILE) / TILE)[..., None], ((c - j * TILE) / TILE)[..., None]
@@ -229,3 +237,105 @@ def test_an_array_two_tables_share_is_not_handed_out_while_one_of_them_lives():
     assert pool.take(shared.shape, shared.dtype) is not shared
     del canvas
     assert pool.take(shared.shape, shared.dtype) is shared  # once no table holds it, it is reused
+
+
+@pytest.mark.parametrize("camera", [PINHOLE, *LENSES[:6]], ids=lambda c: c.model)
+def test_a_window_of_a_canvas_has_the_whole_canvass_rays_boxes_and_masks(camera):
+    margin_px = canvas_margin_px(camera, 0.5)  # (322, 242): not whole tiles
+    image = image_rays(camera)
+    whole = margin_rays(camera, margin_px, image)
+    xy = _canvas_rays(whole)
+    tiles_h, tiles_w = whole.tiles.valid.shape
+    boxes = whole.tiles.nodes[:whole.tiles.valid.size].reshape(tiles_h, tiles_w, 4)
+    for window in ((0, 20, 0, 30), (37, 80, 50, 130), (tiles_h - 23, tiles_h, tiles_w - 23, tiles_w)):
+        part = margin_rays(camera, margin_px, image, window=window)
+        ti0, ti1, tj0, tj1 = window
+        assert part.window == window and part.whole_tiles == (tiles_h, tiles_w)
+        assert part.tiles.valid.shape == (ti1 - ti0, tj1 - tj0)
+        np.testing.assert_array_equal(part.tiles.valid, whole.tiles.valid[ti0:ti1, tj0:tj1])
+        part_boxes = part.tiles.nodes[:part.tiles.valid.size].reshape(ti1 - ti0, tj1 - tj0, 4)
+        np.testing.assert_array_equal(part_boxes, boxes[ti0:ti1, tj0:tj1])
+        r0, c0 = ti0 * TILE, tj0 * TILE
+        part_xy = xy[r0:r0 + part.canvas.canvas_h, c0:c0 + part.canvas.canvas_w]
+        assert part_xy.shape[:2] == (part.canvas.canvas_h, part.canvas.canvas_w)
+        np.testing.assert_array_equal(_canvas_rays(part), part_xy)
+    with pytest.raises(ValueError, match="window"):
+        margin_rays(camera, margin_px, image, window=(0, tiles_h + 1, 0, 4))
+
+
+@pytest.mark.parametrize("camera", [PINHOLE, *LENSES], ids=lambda c: c.model)
+def test_no_ray_of_a_canvas_beyond_its_window_meets_the_box_it_was_cut_for(camera):
+    margin_px = canvas_margin_px(camera, 1.0)
+    whole = margin_rays(camera, margin_px, image_rays(camera))
+    xy = _canvas_rays(whole)
+    ray = np.isfinite(xy).all(axis=2) & _asked(whole, margin_px)
+    rows, cols = np.nonzero(ray)
+    extent = np.nanmax(np.abs(image_rays(camera).grid), axis=(0, 1))  # of the image's rays
+    rng = np.random.default_rng(7)
+    cut = 0
+    for _ in range(24):
+        k = rng.integers(len(rows))
+        centre = xy[rows[k], cols[k]]
+        half = rng.uniform(0.02, 0.15, 2) * extent
+        box = (centre[0] - half[0], centre[0] + half[0], centre[1] - half[1], centre[1] + half[1])
+        window = canvas_window(camera, margin_px, box)
+        if window is None:
+            continue
+        cut += 1
+        ti0, ti1, tj0, tj1 = window
+        x, y = xy[..., 0], xy[..., 1]
+        inside = ray & (box[0] <= x) & (x <= box[1]) & (box[2] <= y) & (y <= box[3])
+        r, c = np.nonzero(inside)
+        assert len(r) and (r // TILE >= ti0).all() and (r // TILE < ti1).all(), (camera.model, box, window)
+        assert (c // TILE >= tj0).all() and (c // TILE < tj1).all(), (camera.model, box, window)
+    if camera.model in ("PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV"):
+        assert cut >= 4  # boxes small enough to cut the canvas down (the others' rims may meet anything)
+
+
+def _frame_scene(tmp_path) -> tuple[Scene, list[int]]:
+    """A long wall and five columns in front of it; and the columns' element indices."""
+    builder = ModelBuilder.new()
+    builder.box("IfcWall", "long wall", (-30.0, 0.0, 0.0), (60.0, 0.25, 3.0))
+    for k in range(5):
+        builder.box("IfcColumn", f"column {k}", (-2.0 + 1.0 * k, -3.0, 0.0), (0.3, 0.3, 2.0))
+    model = read_models([builder.write(tmp_path / "frame.ifc")])
+    columns = [e for e, name in enumerate(model.column("name")) if name.startswith("column")]
+    assert len(columns) == 5
+    return Scene.from_model(model), columns
+
+
+@pytest.mark.parametrize("camera", [PINHOLE, *LENSES[:4], LENSES[4]], ids=lambda c: c.model)
+def test_a_cameras_first_full_silhouettes_on_a_window_count_what_the_whole_canvas_counts(tmp_path, camera):
+    """A camera's first full silhouette at a margin is counted on a window of the canvas (not kept),
+    the next on the whole canvas (kept): the same counts."""
+    scene, columns = _frame_scene(tmp_path)
+    windowed = 0
+    for pose in (look_at([0.5, -9.0, 1.2], [0.0, 0.0, 1.0]), look_at([-3.0, -8.0, 2.5], [1.0, 0.0, 0.5])):
+        renderer = get_renderer("numba", scene)
+        first = renderer.full_silhouette_px(camera, pose, columns)  # in the middle of the view
+        windowed += len(renderer.camera_tables) == 1  # the image's tables only: the window was not kept
+        second = renderer.full_silhouette_px(camera, pose, columns)
+        assert len(renderer.camera_tables) == 2 and second == first and sum(first.values()) > 0
+    assert windowed >= 1
+
+
+def test_a_face_reaching_past_its_window_is_counted_on_the_whole_canvas(tmp_path, monkeypatch):
+    scene, columns = _frame_scene(tmp_path)
+    camera, pose = LENSES[2], look_at([0.5, -9.0, 1.2], [0.0, 0.0, 1.0])
+    elements = list(range(len(scene.element_ranges())))  # the wall too: it reaches past any window
+    whole = get_renderer("numba", scene)
+    whole.full_silhouette_px(camera, pose, columns)  # a first ask: its window, or the whole canvas
+    expected = whole.full_silhouette_px(camera, pose, elements)  # the whole canvas
+
+    asked = []
+
+    def too_small(camera, margin_px, face_box):
+        asked.append(face_box)
+        tiles_h = -(-(camera.height + 2 * margin_px[1]) // TILE)
+        tiles_w = -(-(camera.width + 2 * margin_px[0]) // TILE)
+        return tiles_h // 2, tiles_h // 2 + 2, tiles_w // 2, tiles_w // 2 + 2
+
+    monkeypatch.setattr(ray_tables, "canvas_window", too_small)
+    renderer = get_renderer("numba", scene)
+    assert renderer.full_silhouette_px(camera, pose, elements) == expected
+    assert len(asked) == 1 and len(renderer.camera_tables) == 2  # it went on to the whole canvas and kept it
