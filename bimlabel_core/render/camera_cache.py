@@ -30,6 +30,7 @@ class CameraCache:
         self._entries: OrderedDict = OrderedDict()
         self._bytes: dict[Hashable, int] = {}
         self._building: dict[Hashable, threading.Event] = {}
+        self._generation = 0  # clear() counts up: a build begun before it is not kept
         self._lock = threading.Lock()
 
     def get(self, key: Hashable, build: Callable[[], Any]) -> Any:
@@ -41,20 +42,26 @@ class CameraCache:
                 building = self._building.get(key)
                 if building is None:
                     done = self._building[key] = threading.Event()
+                    generation = self._generation
                     break
             building.wait()  # then take its value, or build it here if that build failed
         try:
             value = build()
+            size = self.size_of(value) if self.size_of is not None else 0
         except BaseException:
             with self._lock:
-                del self._building[key]
+                self._building.pop(key, None)
             done.set()
             raise
         dropped = []
         with self._lock:
+            if self._building.get(key) is done:
+                del self._building[key]
+            if generation != self._generation:  # cleared while building: hand it out, keep nothing
+                done.set()
+                return value
             self._entries[key] = value
-            self._bytes[key] = self.size_of(value) if self.size_of is not None else 0
-            del self._building[key]
+            self._bytes[key] = size
             while len(self._entries) > 1 and (len(self._entries) > self.size or (
                     self.max_bytes is not None and sum(self._bytes.values()) > self.max_bytes)):
                 old, value_dropped = self._entries.popitem(last=False)
@@ -75,9 +82,12 @@ class CameraCache:
             return self._entries[key]
 
     def clear(self) -> None:
+        """Drop every value (not offered back); a build under way is handed to its askers, not kept."""
         with self._lock:
             self._entries.clear()
             self._bytes.clear()
+            self._building.clear()
+            self._generation += 1
 
     def __len__(self) -> int:
         with self._lock:

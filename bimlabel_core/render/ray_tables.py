@@ -221,6 +221,10 @@ def _canvas_layout(camera: Camera, margin_px: tuple[int, int]) -> tuple[int, int
 
 WINDOW_STEP = 16
 """Tiles per side of the coarse cells by which canvas_window bounds where a canvas's rays lie."""
+RIM_GROWTH = 3.0
+"""canvas_window widens the ray box of a cell at the rim of the lens model's rays by this many times its
+size on every side: beyond the last node with a ray, a fold's inverse (a square root) changes by at most
+about 2.4 times the change between two nodes before it."""
 WINDOW_SHARE = 0.85
 """canvas_window gives None (the whole canvas) for a window of more than this share of the canvas's tiles."""
 
@@ -229,19 +233,20 @@ def canvas_window(camera: Camera, margin_px: tuple[int, int], face_box: npt.Arra
                   ) -> tuple[int, int, int, int] | None:
     """The tiles (ti0, ti1, tj0, tj1) of the canvas of margin_rays(camera, margin_px) beyond which no
     ray meets face_box (xmin, xmax, ymin, ymax, normalised plane): those of the coarse cells (WINDOW_STEP
-    tiles a side) whose rays may meet it, and one cell more on every side; None when that is more than
-    WINDOW_SHARE of the canvas (the whole canvas is built and kept instead).
+    tiles a side) whose rays may meet it, and one cell more on every side (one cell for an empty box);
+    None when that is more than WINDOW_SHARE of the canvas (the whole canvas is built and kept instead).
 
     A cell's rays are bounded by the box of the exact rays at the 4 x 4 cell corners around it, widened
     by half its size on every side (the lens models' maps are smooth on that scale; the tables' rays lie
-    within 1e-6 of them), by its whole size where some of those corners have no ray (the rim of a lens
-    model's rays); a cell none of whose corners has a ray has none. full_silhouette_px builds the whole
-    canvas after all where a face's tiles reach the window's edge."""
+    within 1e-6 of them), by RIM_GROWTH times its size where some of those corners have no ray (the rim
+    of a lens model's rays); a cell none of whose corners has a ray has none. That is a bound for smooth
+    maps and folds, not for a fisheye's rays at 90 degrees (x/z without bound): full_silhouette_px builds
+    the whole canvas after all where a face's tiles reach an inner edge of the window."""
     ox, oy, full_h, full_w = _canvas_layout(camera, margin_px)
     tiles_h, tiles_w = -(-full_h // TILE), -(-full_w // TILE)
     x0, x1, y0, y1 = (float(v) for v in np.asarray(face_box, np.float64))
-    if not (x0 <= x1 and y0 <= y1):
-        return None
+    if not (x0 <= x1 and y0 <= y1):  # no face to draw: any window will do
+        return 0, min(WINDOW_STEP, tiles_h), 0, min(WINDOW_STEP, tiles_w)
     cells_h, cells_w = -(-tiles_h // WINDOW_STEP), -(-tiles_w // WINDOW_STEP)
     step = WINDOW_STEP * TILE
     nodes = grid_rays(camera, np.arange(-1, cells_w + 2) * step - ox + 0.5,
@@ -249,7 +254,7 @@ def canvas_window(camera: Camera, margin_px: tuple[int, int], face_box: npt.Arra
     lo, hi = _stencil_range(nodes, np.fmin), _stencil_range(nodes, np.fmax)  # NaN only where no node has a ray
     partial = _stencil_range(np.isnan(nodes).astype(np.float64), np.maximum).max(axis=2) > 0
     with np.errstate(invalid="ignore"):
-        grow = np.where(partial[..., None], 1.0, 0.5) * (hi - lo) + MARGIN_TOLERANCE
+        grow = np.where(partial[..., None], RIM_GROWTH, 0.5) * (hi - lo) + MARGIN_TOLERANCE
         lo, hi = lo - grow, hi + grow
         meets = ((lo[..., 0] <= x1) & (hi[..., 0] >= x0) & (lo[..., 1] <= y1) & (hi[..., 1] >= y0))
     rows, cols = np.nonzero(meets.any(axis=1))[0], np.nonzero(meets.any(axis=0))[0]
@@ -304,8 +309,8 @@ class CameraTables:
             return kept
         if face_box is not None and self._first_ask((camera, margin_px)):
             window = canvas_window(camera, margin_px, face_box)
-            if window is not None:
-                return margin_rays(camera, margin_px, image, np.empty, window)
+            if window is not None:  # registered: the image's arrays it shares are not handed out while it lives
+                return self._pool.register(margin_rays(camera, margin_px, image, np.empty, window))
         return self.whole_canvas(camera, margin_px)
 
     def whole_canvas(self, camera: Camera, margin_px: tuple[int, int]) -> _Rays:

@@ -79,3 +79,43 @@ def test_a_failed_build_leaves_nothing_and_the_next_ask_builds_again():
     with pytest.raises(RuntimeError, match="no rays"):
         cache.get("a", broken)
     assert len(cache) == 0 and cache.get("a", lambda: "A") == "A"
+
+
+def test_a_thread_waiting_on_a_failed_build_builds_the_value_itself():
+    cache = CameraCache()
+    started, results = threading.Event(), []
+
+    def broken():
+        started.set()
+        time.sleep(0.1)
+        raise RuntimeError("no rays")
+
+    def ask_broken():
+        with pytest.raises(RuntimeError):
+            cache.get("a", broken)
+
+    first = threading.Thread(target=ask_broken)
+    first.start()
+    started.wait(5)
+    second = threading.Thread(target=lambda: results.append(cache.get("a", lambda: "A")))
+    second.start()
+    first.join()
+    second.join()
+    assert results == ["A"] and cache.peek("a") == "A"
+
+
+def test_a_value_built_while_the_cache_is_cleared_is_handed_out_but_not_kept():
+    cache = CameraCache()
+    release, results = threading.Event(), []
+
+    def slow():
+        release.wait(5)
+        return "A"
+
+    thread = threading.Thread(target=lambda: results.append(cache.get("a", slow)))
+    thread.start()
+    time.sleep(0.05)
+    cache.clear()
+    release.set()
+    thread.join()
+    assert results == ["A"] and len(cache) == 0 and cache.peek("a") is None

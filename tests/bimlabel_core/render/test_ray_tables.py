@@ -316,7 +316,8 @@ def test_a_cameras_first_full_silhouettes_on_a_window_count_what_the_whole_canva
         windowed += len(renderer.camera_tables) == 1  # the image's tables only: the window was not kept
         second = renderer.full_silhouette_px(camera, pose, columns)
         assert len(renderer.camera_tables) == 2 and second == first and sum(first.values()) > 0
-    assert windowed >= 1
+    if camera.model != "OPENCV_FISHEYE":  # its rim cells may meet anything: the whole canvas at once
+        assert windowed >= 1
 
 
 def test_a_face_reaching_past_its_window_is_counted_on_the_whole_canvas(tmp_path, monkeypatch):
@@ -339,3 +340,32 @@ def test_a_face_reaching_past_its_window_is_counted_on_the_whole_canvas(tmp_path
     renderer = get_renderer("numba", scene)
     assert renderer.full_silhouette_px(camera, pose, elements) == expected
     assert len(asked) == 1 and len(renderer.camera_tables) == 2  # it went on to the whole canvas and kept it
+
+
+def test_a_windowed_canvas_keeps_the_image_grid_it_shares_from_being_handed_out():
+    """A window of a camera's canvas (not kept) shares the image's grid: while a silhouette still counts
+    on it, the grid is not reused for later cameras, however many evict the camera's image tables."""
+    tables = CameraTables()
+    cameras = [Camera("OPENCV", 1280, 960, np.array([1000.0 + k, 1000.0, 640.0, 480.0, -0.05, 0.01, 0.0, 0.0]))
+               for k in range(8)]
+    tables.canvas(cameras[0], (0, 0))
+    held = tables.canvas(cameras[0], canvas_margin_px(cameras[0], 1.0), [-0.05, 0.05, -0.05, 0.05])
+    assert held.window is not None
+    before = held.grid.copy()
+    for camera in cameras[1:]:
+        assert tables.canvas(camera, (0, 0)).grid is not held.grid
+    np.testing.assert_array_equal(held.grid, before)
+
+
+@pytest.mark.parametrize("camera", LENSES, ids=lambda c: c.model)
+def test_a_rows_deviation_bounds_how_far_its_rays_stray_from_the_line_between_its_ends(camera):
+    rays = image_rays(camera)
+    whole_w = camera.width // TILE
+    grid = rays.grid[:, :whole_w * TILE].astype(np.float64).reshape(camera.height, whole_w, TILE, 2)
+    u = np.arange(TILE)[:, None]
+    line = grid[:, :, :1] + (grid[:, :, -1:] - grid[:, :, :1]) * (u / (TILE - 1))
+    measured = np.abs(grid - line).max(axis=2)  # (height, whole_w, 2)
+    finite = np.isfinite(measured)
+    assert finite.mean() > 0.5
+    assert (rays.tiles.deviation[finite] >= measured[finite]).all()
+    assert np.isinf(rays.tiles.deviation[~finite]).all()  # a row without every ray is tested pixel by pixel
