@@ -137,7 +137,8 @@ class LabelSettings:
     min_visib_fract: float = 0.0
     """...and at least this ``visib_fract`` (visible / full projected pixels, in and outside the frame)."""
     segmentation_format: SegmentationFormat = "rle"
-    """'rle' (compressed RLE, the contract's default) or 'polygon' (outer contours, for other tools)."""
+    """'rle' (compressed RLE, the contract's default) or 'polygon' (a polygon per part through its boundary
+    pixels' centres, which cv2.fillPoly fills back to the mask; a mask with a hole stays RLE)."""
     crops: bool = False
     """Also write a classification crop per label (OUT/<name>/crops/<category>/); decodes every photo."""
 
@@ -185,6 +186,13 @@ class DatasetConfig:
     """How ``dataset/images/`` gets the user's photos: 'copy' (a copy-on-write clone where the file
     system has one, else a plain copy) or 'symlink' (a link to the photo where it lies; the dataset
     then depends on that folder). Never a hard link: editing the dataset must not edit the photos."""
+    yolo: bool = False
+    """Also write ``OUT/<name>/yolo/``: data.yaml, images (linked to the dataset's) and labels in the
+    Ultralytics segment format, class ids from 0 in the COCO files' category order."""
+    keep_empty_categories: bool = False
+    """List in the COCO files (and YOLO's names) the categories no annotation of the dataset has; by
+    default they are left out (COCOeval scores an empty category -1). Ids stay those of
+    ``dataset/category_ids.json`` either way."""
 
 
 MIB = 1 << 20
@@ -270,7 +278,7 @@ class Site:
 TOP_LEVEL_KEYS = ("name", "ifc", "schedule", "categories", "storage", "observations", "labels", "split",
                   "render", "dataset", "model", "cache")
 CACHE_KEYS = ("folder", "size_limit_gb")
-DATASET_KEYS = ("photos",)
+DATASET_KEYS = ("photos", "yolo", "keep_empty_categories")
 MODEL_KEYS = ("ifczip_max_mb", "ifczip_max_ratio")
 OBSERVATION_KEYS = ("date", "images", "reconstruction", "as_built", "registration")
 
@@ -518,7 +526,17 @@ def _dataset(ctx: _Context, value: Any) -> DatasetConfig:
     ctx.check_keys(value, "dataset", DATASET_KEYS)
     return DatasetConfig(
         photos=_choice(ctx, value, "dataset", "photos", DatasetConfig.photos, get_args(PhotoPlacement)),
+        yolo=_flag(ctx, value, "dataset", "yolo", DatasetConfig.yolo),
+        keep_empty_categories=_flag(ctx, value, "dataset", "keep_empty_categories",
+                                    DatasetConfig.keep_empty_categories),
     )
+
+
+def _flag(ctx: _Context, table: dict, section: str, key: str, default: bool) -> bool:
+    value = table.get(key, default)
+    if not isinstance(value, bool):
+        raise ctx.error(f"{section}.{key}", f"{value!r} is not true or false")
+    return value
 
 
 def _model(ctx: _Context, value: Any) -> ModelConfig:
@@ -542,15 +560,12 @@ def _cache(ctx: _Context, value: Any) -> CacheSettings:
 
 def _labels(ctx: _Context, value: Any) -> LabelSettings:
     ctx.check_keys(value, "labels", ("min_visible_px", "min_visib_fract", "segmentation_format", "crops"))
-    crops = value.get("crops", False)
-    if not isinstance(crops, bool):
-        raise ctx.error("labels.crops", f"{crops!r} is not true or false")
     return LabelSettings(
         min_visible_px=_int(ctx, value, "labels", "min_visible_px", LabelSettings.min_visible_px, minimum=0),
         min_visib_fract=_fraction(ctx, value, "labels", "min_visib_fract", LabelSettings.min_visib_fract),
         segmentation_format=_choice(ctx, value, "labels", "segmentation_format",
                                     LabelSettings.segmentation_format, get_args(SegmentationFormat)),
-        crops=crops,
+        crops=_flag(ctx, value, "labels", "crops", LabelSettings.crops),
     )
 
 

@@ -42,6 +42,7 @@ from bimlabel_core.config.site import (
     SplitSettings,
 )
 from bimlabel_core.dataset.placement import PlaceMode, is_copy_of, place_image
+from bimlabel_core.dataset.yolo_export import YOLO, YoloWriter, label_path
 from bimlabel_core.files.atomic_files import (
     replace_folder,
     temporary_name,
@@ -50,7 +51,7 @@ from bimlabel_core.files.atomic_files import (
 )
 from bimlabel_core.files.digests import digest_of
 from bimlabel_core.files.output_names import check_photo_name, crop_prefix, label_png_name, overlay_name
-from bimlabel_core.labels.batch_summary import RECORDS_FILE, read_batch_summary
+from bimlabel_core.labels.batch_summary import RECORDS_FILE, labels_by_category, read_batch_summary
 
 INPUTS_FILE = "dataset-inputs.json"
 """In OUT/<name>/cache: the digest of the inputs of the dataset in place and the photos it holds."""
@@ -82,6 +83,11 @@ class DatasetSettings:
     Never a hard link: editing a dataset image must not edit the photo. Photos bimlabel fetched into
     its own cache (a manifest's images_in_cache) are hard-linked whatever this says."""
 
+    yolo: bool = DatasetConfig.yolo
+    """Also write OUT/<name>/yolo (dataset.yolo_export)."""
+    keep_empty_categories: bool = DatasetConfig.keep_empty_categories
+    """List the categories without annotations too (by default they are left out, ids unchanged)."""
+
     def __post_init__(self) -> None:
         if self.photos not in get_args(PhotoPlacement):
             raise ValueError(f"[dataset] photos must be 'copy' or 'symlink', got {self.photos!r}")
@@ -91,7 +97,8 @@ class DatasetSettings:
         """The site's settings; `seed` (the command line's --seed) overrides [split] seed."""
         return cls(categories=categories, ratios=site.split.ratios, split_by=site.split.split_by,
                    seed=site.split.seed if seed is None else seed,
-                   segmentation_format=site.labels.segmentation_format, photos=site.dataset.photos)
+                   segmentation_format=site.labels.segmentation_format, photos=site.dataset.photos,
+                   yolo=site.dataset.yolo, keep_empty_categories=site.dataset.keep_empty_categories)
 
 
 @dataclass(frozen=True)
@@ -122,12 +129,21 @@ def write_dataset(site: str, observations: list[dict], settings: DatasetSettings
     try:
         summary, listing = _build(site, _batches(observations, settings), settings, staging, site_out / "dataset")
         inputs_file.unlink(missing_ok=True)  # no stale claim while the swap is under way
-        for name in ("dataset", "crops"):
-            replace_folder(staging / name, site_out / name)
+        for name in ("dataset", "crops", YOLO):
+            if (staging / name).is_dir():
+                replace_folder(staging / name, site_out / name)
+            elif (site_out / name).exists():  # a YOLO folder of an earlier run's settings: not this dataset's
+                replace_folder(_empty_folder(staging / name), site_out / name)
+                shutil.rmtree(site_out / name)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     write_file_atomically(inputs_file, lambda tmp: _write_json(tmp, {"digest": inputs, "files": listing}))
     return summary
+
+
+def _empty_folder(path: Path) -> Path:
+    path.mkdir()
+    return path
 
 
 def _write_json(path: Path, value: Any) -> None:
@@ -166,11 +182,15 @@ def _build(site: str, batches: list[_Batch], settings: DatasetSettings, staging:
                            settings.split_by)
     categories = category_records(settings.categories)
     category_ids = {c["name"]: c["id"] for c in categories}
+    instances = _labels_by_category(batches, category_ids)
+    listed = _listed_categories(categories, instances, settings.keep_empty_categories)
     dataset, crops = staging / "dataset", staging / "crops"
     crops.mkdir(parents=True)
     counter = SummaryCounter({c["id"]: c["name"] for c in categories}, SPLITS)
     info = {"description": f"bimlabel dataset of site {site}", "site": site}
-    writers = {s: CocoFileWriter(dataset / "annotations" / f"instances_{s}.json", categories, info) for s in SPLITS}
+    writers = {s: CocoFileWriter(dataset / "annotations" / f"instances_{s}.json", listed, info) for s in SPLITS}
+    yolo = YoloWriter(staging / YOLO, previous.parent / YOLO, [c["name"] for c in listed],
+                      {c["id"]: k for k, c in enumerate(listed)}, SPLITS) if settings.yolo else None
     records = _BatchRecords(batches, batch_of)
     overlays = []
     ann_id = 0
@@ -182,23 +202,61 @@ def _build(site: str, batches: list[_Batch], settings: DatasetSettings, staging:
                 overlays.append(key)
             writers[split].add_image(image_record(image_id, key, record["width"], record["height"],
                                                   observation_date=batch.date, site=site))
-            annotations = _annotations(record, image_id, ann_id + 1, settings, category_ids, batch.folder)
+            annotations, labels = _annotations(record, image_id, ann_id + 1, settings, category_ids, batch.folder)
             for annotation in annotations:
                 writers[split].add_annotation(annotation)
+            if yolo is not None:
+                yolo.add_photo(split, key, dataset / IMAGES / split / key, record["width"], record["height"],
+                               [(a["category_id"], label) for a, label in zip(annotations, labels, strict=True)])
             ann_id += len(annotations)
             counter.add_images(split)
             counter.add_labels(split, annotations)
         for writer in writers.values():
             writer.close()
+        if yolo is not None:
+            yolo.close()
     finally:
         for writer in writers.values():
             writer.abort()
     summary = counter.summary()
+    write_bytes_atomically(dataset / CATEGORY_IDS_FILE, _category_ids_json(categories, instances, listed))
     write_bytes_atomically(dataset / "summary.json", (json.dumps(summary, indent=1, sort_keys=True) + "\n").encode())
     write_bytes_atomically(dataset / "summary.md", summary_markdown(summary).encode())
     listing = {"images": {s: [keys[i] for i in np.flatnonzero(splits == j).tolist()] for j, s in enumerate(SPLITS)},
-               "overlays": overlays}
+               "overlays": overlays, "yolo": settings.yolo}
     return summary, listing
+
+
+CATEGORY_IDS_FILE = "category_ids.json"
+"""dataset/category_ids.json: every configured category, its COCO id (its place in the configured order,
+the value of its pixels in the semantic PNGs), its annotations and whether the COCO files list it."""
+
+
+def _labels_by_category(batches: list[_Batch], category_ids: dict[str, int]) -> dict[str, int]:
+    """Annotations per category over all batches, from their summaries (before any record is read)."""
+    totals = dict.fromkeys(category_ids, 0)
+    for batch in batches:
+        for category, count in labels_by_category(batch.folder).items():
+            if category not in totals:
+                raise ValueError(f"labelled batch {batch.folder}: labels of category {category!r}, not one of the "
+                                 f"dataset's {list(category_ids)}")
+            totals[category] += count
+    return totals
+
+
+def _listed_categories(categories: list[dict], instances: dict[str, int], keep_empty: bool) -> list[dict]:
+    """The categories the COCO files list: those with annotations, or all of them when keep_empty is set
+    or no category has any (ids are never renumbered)."""
+    if keep_empty or not any(instances.values()):
+        return categories
+    return [c for c in categories if instances[c["name"]] > 0]
+
+
+def _category_ids_json(categories: list[dict], instances: dict[str, int], listed: list[dict]) -> bytes:
+    names = {c["name"] for c in listed}
+    rows = [{"id": c["id"], "name": c["name"], "annotations": instances[c["name"]], "listed": c["name"] in names}
+            for c in categories]
+    return (json.dumps(rows, indent=1) + "\n").encode()
 
 
 def _photo_keys(batches: list[_Batch]) -> tuple[list[str], array]:
@@ -293,13 +351,13 @@ def _place_photo(photo: Path, dst: Path, mode: PlaceMode, earlier: list[Path]) -
 
 
 def _annotations(record: dict, image_id: int, first_id: int, settings: DatasetSettings,
-                 category_ids: dict[str, int], folder: Path) -> list[dict[str, Any]]:
-    """The COCO annotations of one photo's record, ids from first_id."""
+                 category_ids: dict[str, int], folder: Path) -> tuple[list[dict[str, Any]], list[Any]]:
+    """The COCO annotations of one photo's record, ids from first_id, and their visible masks."""
     from bimlabel_core.labels.coco import annotation_record
     from bimlabel_core.labels.element_labels import ElementLabel
 
     size = (record["height"], record["width"])
-    annotations = []
+    annotations, labels = [], []
     for ann_id, label in enumerate(record["labels"], start=first_id):
         category_id = category_ids.get(label["category"])
         if category_id is None:
@@ -311,7 +369,8 @@ def _annotations(record: dict, image_id: int, first_id: int, settings: DatasetSe
             element_label, image_id=image_id, ann_id=ann_id, category_id=category_id, ifc_guid=label["ifc_guid"],
             ifc_class=label["ifc_class"], px_count_all=label["px_count_all"],
             segmentation_format=settings.segmentation_format))
-    return annotations
+        labels.append(element_label)
+    return annotations, labels
 
 
 def _inputs_digest(site: str, observations: list[dict], settings: DatasetSettings) -> str:
@@ -331,6 +390,9 @@ def _current_summary(site_out: Path, inputs_file: Path, inputs: str) -> dict | N
         dataset = str(site_out / "dataset")
         if not all(os.path.isfile(os.path.join(dataset, p)) for p in listed_files(recorded["files"])):
             return None
+        yolo = str(site_out / YOLO)
+        if not all(os.path.isfile(os.path.join(yolo, p)) for p in yolo_files(recorded["files"])):
+            return None
         summary = json.loads((site_out / "dataset" / "summary.json").read_text())
         return summary if isinstance(summary, dict) else None
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
@@ -340,7 +402,7 @@ def _current_summary(site_out: Path, inputs_file: Path, inputs: str) -> dict | N
 def listed_files(listing: dict) -> Iterator[str]:
     """The files of a dataset (paths relative to dataset/) that its listing names: the COCO files and
     summary, every photo and its two label PNGs, the overlays (crops are not listed)."""
-    yield from [f"annotations/instances_{s}.json" for s in SPLITS] + ["summary.json", "summary.md"]
+    yield from [f"annotations/instances_{s}.json" for s in SPLITS] + ["summary.json", "summary.md", CATEGORY_IDS_FILE]
     for split, keys in listing["images"].items():
         for key in keys:
             date, name = key.split("/", 1)
@@ -349,6 +411,16 @@ def listed_files(listing: dict) -> Iterator[str]:
     for key in listing["overlays"]:
         date, name = key.split("/", 1)
         yield f"overlays/{date}/{overlay_name(name)}"
+
+
+def yolo_files(listing: dict) -> Iterator[str]:
+    """The files of the YOLO folder (paths relative to yolo/) the listing names; none without YOLO."""
+    if not listing.get("yolo", False):
+        return
+    yield "data.yaml"
+    for split, keys in listing["images"].items():
+        for key in keys:
+            yield from (f"images/{split}/{key}", label_path(split, key))
 
 
 def read_dataset(dataset_dir: str | Path) -> dict:

@@ -17,13 +17,18 @@ SUMMARY_FILE = "summary.json"
 
 
 def summarise_records(records: Mapping) -> dict:
-    """The summary of a batch's records: images and labels (counts), failed ([name, reason] pairs),
-    visible_px (photo name -> {GlobalId -> visible pixels}) and ties (photo name -> [winner, loser,
-    pixels] triples, photos that have any)."""
+    """The summary of a batch's records: images and labels (counts), labels_by_category (category ->
+    labels), failed ([name, reason] pairs), visible_px (photo name -> {GlobalId -> visible pixels}) and
+    ties (photo name -> [winner, loser, pixels] triples, photos that have any)."""
     images = records["images"]
+    by_category: dict[str, int] = {}
+    for record in images:
+        for label in record["labels"]:
+            by_category[label["category"]] = by_category.get(label["category"], 0) + 1
     return {
         "images": len(images),
         "labels": sum(len(r["labels"]) for r in images),
+        "labels_by_category": by_category,
         "failed": [list(f) for f in records["failed"]],
         "visible_px": {r["name"]: r["visible_px"] for r in images},
         "ties": {r["name"]: r["ties"] for r in images if r.get("ties")},
@@ -50,6 +55,18 @@ def read_batch_summary(folder: str | Path) -> dict:
             raise ValueError(f"{path}: not a labelled batch's records ({exc})") from None
     except (OSError, ValueError) as exc:
         raise ValueError(f"{path}: unreadable batch summary ({exc})") from None
+
+
+def labels_by_category(folder: str | Path) -> dict[str, int]:
+    """The batch's labels per category; from its records when its summary is older than that count."""
+    summary = read_batch_summary(folder)
+    if "labels_by_category" in summary:
+        return summary["labels_by_category"]
+    path = Path(folder) / RECORDS_FILE
+    try:
+        return summarise_records(json.loads(path.read_text()))["labels_by_category"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: not a labelled batch's records ({exc})") from None
 
 
 def is_labelled_batch(folder: str | Path) -> bool:

@@ -25,7 +25,8 @@ from pycocotools import mask as mask_utils
 
 from bimlabel_core.config.site import LabelSettings, SegmentationFormat
 from bimlabel_core.files.atomic_files import temporary_name, write_bytes_atomically
-from bimlabel_core.labels.element_labels import ElementLabel, RleDict, convex_hull, extract_labels, polygons
+from bimlabel_core.labels.element_labels import ElementLabel, RleDict, convex_hull, extract_labels
+from bimlabel_core.labels.polygon_tracing import coco_polygons
 
 SUPERCATEGORY = "building_element"
 """The one supercategory of every label category."""
@@ -125,8 +126,9 @@ def annotation_record(label: ElementLabel, *, image_id: int, ann_id: int, catego
     px_count_visib, px_count_all, convex_hull, attributes (the extra fields again: :data:`ATTRIBUTE_FIELDS`)
     [, amodal_segmentation] [, bbox_amodal].
 
-    segmentation is the compressed RLE of the visible mask, or with segmentation_format="polygon" the
-    outlines of its parts (pixel corners; holes are filled, so RLE stays the default). area and
+    segmentation is the compressed RLE of the visible mask, or with segmentation_format="polygon" one
+    polygon per part through its boundary pixels' centres (polygon_tracing.coco_polygons: cv2.fillPoly
+    gives the mask back); a mask with a hole keeps its RLE, so area always agrees with it. area and
     px_count_visib are the visible pixels; bbox is [x, y, w, h] as pycocotools.mask.toBbox gives it;
     visib_fract is `visib_fract(area, px_count_all)`; convex_hull is a flat pixel-corner polygon.
     amodal_rle is the unoccluded mask inside the frame, as an RLE or an (h, w) bool mask; bbox_amodal
@@ -141,9 +143,9 @@ def annotation_record(label: ElementLabel, *, image_id: int, ann_id: int, catego
     if segmentation_format == "rle":
         segmentation: Any = label.rle
     elif segmentation_format == "polygon":
-        segmentation = polygons(label)
-        if not segmentation:
-            raise ValueError(f"element {label.element}: no polygon with >= 3 points")
+        segmentation = coco_polygons(label)
+        if segmentation is None:
+            segmentation = label.rle
     else:
         raise ValueError(f"segmentation_format must be 'rle' or 'polygon', got {segmentation_format!r}")
     record: dict[str, Any] = {

@@ -1,12 +1,12 @@
-"""Element-index buffer -> per-element labels: pixel count, visible box, COCO RLE, polygons, hull.
+"""Element-index buffer -> per-element labels: pixel count, visible box, COCO RLE, hull.
 
 COCO conventions (pycocotools ``maskApi.c``): an RLE runs over the mask in column-major order (down
 each column, then the next column), alternating background and foreground counts and starting with
 background; the compressed ``counts`` string is pycocotools' 6-bit LEB128 variant of the count
 deltas. Boxes are ``[x, y, w, h]`` in pixels with (x, y) the top-left corner of the top-left pixel
-(the minimum column and row), so ``w = max_col - min_col + 1``. Polygon and hull vertices are pixel
-corners (the top-left pixel spans [0, 1] x [0, 1]; its centre is (0.5, 0.5) as in COLMAP), so a
-polygon encloses its pixels and pycocotools rasterises it back to them.
+(the minimum column and row), so ``w = max_col - min_col + 1``. Hull vertices are pixel corners (the
+top-left pixel spans [0, 1] x [0, 1]; its centre is (0.5, 0.5) as in COLMAP), so the hull encloses its
+pixels. Polygons that OpenCV fills back to the mask are traced in polygon_tracing.
 """
 
 from __future__ import annotations
@@ -303,7 +303,8 @@ def _bbox_of_runs(counts, h):
     return x0, y0, x1 - x0 + 1, y1 - y0 + 1
 
 
-def _as_box(obj: ElementLabel | RleDict | npt.NDArray[np.bool_]) -> tuple[npt.NDArray[np.uint8], int, int]:
+def mask_box(obj: ElementLabel | RleDict | npt.NDArray[np.bool_]) -> tuple[npt.NDArray[np.uint8], int, int]:
+    """(mask (bh, bw) uint8 of the foreground's box, x0, y0) of a label, an RLE or an (h, w) mask."""
     if isinstance(obj, (ElementLabel, dict)):
         return decode_box(obj)
     mask = np.asarray(obj)
@@ -316,7 +317,7 @@ def _as_box(obj: ElementLabel | RleDict | npt.NDArray[np.bool_]) -> tuple[npt.ND
     return np.ascontiguousarray(mask[y0:y1, x0:x1] != 0, np.uint8), int(x0), int(y0)
 
 
-# --- polygons --------------------------------------------------------------------------------------
+# --- the convex hull -------------------------------------------------------------------------------
 
 @numba.njit(cache=True, nogil=True)
 def _column_extents(counts, h, x0, box_w):
@@ -365,7 +366,7 @@ def convex_hull(label_or_mask_rle: ElementLabel | RleDict | npt.NDArray[np.bool_
             return []
         top, bottom = _column_extents(counts, h, x0, box_w)
     else:
-        crop, x0, y0 = _as_box(label_or_mask_rle)
+        crop, x0, y0 = mask_box(label_or_mask_rle)
         if crop.size == 0:
             return []
         top = crop.argmax(axis=0) + y0
@@ -409,50 +410,3 @@ def _hull_candidates(cols, top, bottom):
             out[count, 0], out[count, 1] = xs[i], ys[i]
             count += 1
     return out[:count]
-
-
-def polygons(label_or_mask_rle: ElementLabel | RleDict | npt.NDArray[np.bool_], min_points: int = 3,
-             tolerance_px: float = 0.0) -> list[list[float]]:
-    """Outer outlines of the visible parts as COCO polygons ([[x1, y1, ...], ...], pixel corners).
-
-    Each 8-connected part gives one polygon that follows the pixel edges exactly, so pycocotools
-    rasterises it back to the part's pixels. Holes are not representable (a COCO polygon list is a
-    union) and are filled: keep RLE where holes matter. Parts with fewer than min_points vertices are
-    dropped; tolerance_px > 0 simplifies the outlines (cv2.approxPolyDP, pixels).
-    """
-    if min_points < 3:
-        raise ValueError(f"min_points must be >= 3 (a polygon), got {min_points}")
-    crop, x0, y0 = _as_box(label_or_mask_rle)
-    if crop.size == 0:
-        return []
-    # Traced at twice the resolution, an outline runs through the boundary half-pixels; the left/top
-    # half of pixel i has even index 2i, the right/bottom half odd index 2i + 1, so (k + 1) // 2 is the
-    # pixel corner on the outside of the part.
-    fine = np.repeat(np.repeat(crop, 2, axis=0), 2, axis=1)
-    contours, _ = cv2.findContours(fine, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    out = []
-    for contour in contours:
-        points = (contour.reshape(-1, 2) + 1) // 2
-        points = _drop_collinear(_drop_repeats(points))
-        if tolerance_px > 0 and len(points) > 3:
-            points = cv2.approxPolyDP(points.reshape(-1, 1, 2).astype(np.int32), tolerance_px, True)
-            points = points.reshape(-1, 2)
-        if len(points) >= min_points:
-            out.append([float(v) for v in (points + (x0, y0)).reshape(-1)])
-    out.sort(key=lambda poly: (poly[1], poly[0]))  # deterministic order: top-most part first
-    return out
-
-
-def _drop_repeats(points: npt.NDArray[np.int32]) -> npt.NDArray[np.int32]:
-    keep = np.any(points != np.roll(points, 1, axis=0), axis=1)
-    return points[keep] if keep.any() else points[:1]
-
-
-def _drop_collinear(points: npt.NDArray[np.int32]) -> npt.NDArray[np.int32]:
-    if len(points) < 3:
-        return points
-    before, after = np.roll(points, 1, axis=0), np.roll(points, -1, axis=0)
-    d1, d2 = points - before, after - points
-    cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
-    dot = d1[:, 0] * d2[:, 0] + d1[:, 1] * d2[:, 1]
-    return points[(cross != 0) | (dot < 0)]

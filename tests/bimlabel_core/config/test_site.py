@@ -325,18 +325,21 @@ def test_bad_storage_tables_are_refused_naming_the_key(tmp_path, table, message)
 
 def test_dataset_and_model_settings_default_and_parse(tmp_path):
     site = read_site(_write(tmp_path, MINIMAL_SITE))
-    assert site.dataset == DatasetConfig(photos="copy")
+    assert site.dataset == DatasetConfig(photos="copy", yolo=False, keep_empty_categories=False)
     assert site.model == ModelConfig(ifczip_max_bytes=4096 * 2**20, ifczip_max_ratio=200.0)
-    site = read_site(_write(tmp_path, _site(tail='[dataset]\nphotos = "symlink"\n\n'
+    site = read_site(_write(tmp_path, _site(tail='[dataset]\nphotos = "symlink"\nyolo = true\n'
+                                                 'keep_empty_categories = true\n\n'
                                                  '[model]\nifczip_max_mb = 12\nifczip_max_ratio = 50\n')))
-    assert site.dataset.photos == "symlink"
+    assert site.dataset == DatasetConfig(photos="symlink", yolo=True, keep_empty_categories=True)
     assert site.model.ifczip_max_bytes == 12 * 2**20 and site.model.ifczip_max_ratio == 50.0
     assert isinstance(site.model.ifczip_max_ratio, float)
 
 
 BAD_SETTINGS = {
     "hard links": ('[dataset]\nphotos = "hardlink"\n', r"dataset\.photos: 'hardlink' is not one of copy, symlink"),
-    "unknown dataset key": ('[dataset]\nyolo = true\n', r"dataset\.yolo: unknown key"),
+    "unknown dataset key": ('[dataset]\nyollo = true\n', r"dataset\.yollo: unknown key.*yolo"),
+    "yolo as text": ('[dataset]\nyolo = "yes"\n', r"dataset\.yolo: 'yes' is not true or false"),
+    "keep as number": ('[dataset]\nkeep_empty_categories = 1\n', r"dataset\.keep_empty_categories: 1 is not true"),
     "zero MiB": ("[model]\nifczip_max_mb = 0\n", r"model\.ifczip_max_mb: expected an integer >= 1, got 0"),
     "MiB as text": ('[model]\nifczip_max_mb = "4 GB"\n', r"model\.ifczip_max_mb: expected an integer >= 1"),
     "fractional ratio": ("[model]\nifczip_max_ratio = 0.5\n", r"model\.ifczip_max_ratio: expected an integer"),

@@ -132,15 +132,22 @@ def test_the_dataset_follows_detectron2_conventions(tmp_path, segmentation_forma
     for path in paths.values():
         document = coco.read_coco(path)
         ids = [c["id"] for c in document["categories"]]
-        assert ids == list(range(1, len(ids) + 1))
+        assert ids == sorted(ids) and set(ids) <= set(range(1, len(DEFAULT_CATEGORIES) + 1))
         category_lists.append(document["categories"])
         for ann in document["annotations"]:
             assert "ignore" not in ann and ann["iscrowd"] == 0
             assert ann["bbox"][2] > 0 and ann["bbox"][3] > 0
             assert ann["category_id"] in ids
-            if segmentation_format == "polygon":
+            if segmentation_format == "polygon" and isinstance(ann["segmentation"], list):
                 parts = ann["segmentation"]
                 assert parts and all(len(p) >= 6 and len(p) % 2 == 0 for p in parts)
+                image = next(i for i in document["images"] if i["id"] == ann["image_id"])
+                filled = np.zeros((image["height"], image["width"]), np.uint8)
+                cv2.fillPoly(filled, [np.asarray(p).reshape(-1, 2).astype(np.int32) for p in parts], 1)
+                assert int(filled.sum()) == ann["area"]  # OpenCV fills them back to the visible pixels
+            elif segmentation_format == "polygon":  # a mask with a hole keeps its RLE
+                mask = mask_utils.decode(ann["segmentation"])
+                assert cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)[1][0, :, 3].max() >= 0
             else:
                 assert set(ann["segmentation"]) == {"size", "counts"}
                 assert isinstance(ann["segmentation"]["counts"], str)

@@ -240,7 +240,7 @@ def test_the_reuse_check_lists_every_photo_png_and_overlay_without_reading_the_c
     listing = json.loads((out / "cache" / "dataset-inputs.json").read_text())["files"]
     listed = set(dataset_writer.listed_files(listing))
     on_disk = {str(p.relative_to(out / "dataset")) for p in (out / "dataset").rglob("*") if p.is_file()}
-    assert listed == on_disk and len(listed) == 5 + 3 * 12 + 4
+    assert listed == on_disk and len(listed) == 6 + 3 * 12 + 4
 
 
 def test_photos_are_copies_of_their_own_and_editing_one_leaves_the_photo(tmp_path, monkeypatch):
@@ -323,7 +323,7 @@ def test_photos_sharing_a_stem_and_prefixes_keep_their_own_pngs_and_crops(tmp_pa
 
 def test_a_label_of_a_category_the_dataset_does_not_have_is_rejected_naming_the_batch(tmp_path):
     manifests = _manifests(tmp_path)
-    with pytest.raises(ValueError, match=r"records.json: photo 'IMG_00\d.jpg' has a label of category 'wall'"):
+    with pytest.raises(ValueError, match=r"labelled batch .*batches/2015-06-26-\S+: labels of category 'wall'"):
         write_dataset("demo", manifests, DatasetSettings(categories=("column", "slab")), tmp_path / "out")
     assert not [p for p in (tmp_path / "out").iterdir() if TEMPORARY_PATTERN.match(p.name)]  # staging removed
 

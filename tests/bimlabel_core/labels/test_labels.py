@@ -84,13 +84,9 @@ def test_an_element_split_by_an_occluder_gives_one_label_with_both_parts():
     decoded = mask_utils.decode(wall.rle).astype(bool)
     np.testing.assert_array_equal(decoded, index == 1)
     assert wall.bbox_xywh == (2, 5, 26, 10)
-    parts = lab.polygons(wall)
-    assert len(parts) == 2
-    redrawn = mask_utils.decode(mask_utils.merge(mask_utils.frPyObjects(parts, 20, 30))).astype(bool)
-    np.testing.assert_array_equal(redrawn, index == 1)
 
 
-def test_a_ring_keeps_its_hole_in_the_rle_and_polygons_fill_it():
+def test_a_ring_keeps_its_hole_in_the_rle():
     index = np.full((16, 16), -1, np.int32)
     index[2:14, 3:13] = 4
     index[6:10, 6:9] = -1  # a window through the wall
@@ -98,10 +94,6 @@ def test_a_ring_keeps_its_hole_in_the_rle_and_polygons_fill_it():
     decoded = mask_utils.decode(ring.rle)
     assert not decoded[6:10, 6:9].any()
     np.testing.assert_array_equal(decoded.astype(bool), index == 4)
-    outline = lab.polygons(ring)
-    assert len(outline) == 1
-    filled = mask_utils.decode(mask_utils.merge(mask_utils.frPyObjects(outline, 16, 16)))
-    assert filled[2:14, 3:13].all() and filled.sum() == 12 * 10
 
 
 def test_counts_agree_with_the_renderer_bookkeeping():
@@ -207,37 +199,5 @@ def _rle_str(mask: np.ndarray) -> dict:
     return {"size": rle["size"], "counts": rle["counts"].decode("ascii")}
 
 
-def _filled(mask: np.ndarray) -> np.ndarray:
-    """mask with its holes (background not 4-connected to the border) filled."""
-    import cv2
-
-    n, comp = cv2.connectedComponents((~mask).astype(np.uint8), connectivity=4)
-    outside = set(comp[0]) | set(comp[-1]) | set(comp[:, 0]) | set(comp[:, -1])
-    holes = [k for k in range(1, n) if k not in outside]
-    return mask | np.isin(comp, holes)
-
-
-def test_polygons_follow_pixel_edges_so_pycocotools_redraws_the_mask_without_holes():
-    import cv2
-
-    rng = np.random.default_rng(2)
-    for _ in range(100):
-        noise = cv2.GaussianBlur(rng.random((30, 40)), (0, 0), 1.5)
-        mask = noise > np.quantile(noise, 0.6)
-        parts = lab.polygons(mask)
-        assert parts and all(len(p) >= 6 and len(p) % 2 == 0 for p in parts)
-        redrawn = mask_utils.decode(mask_utils.merge(mask_utils.frPyObjects(parts, 30, 40))).astype(bool)
-        np.testing.assert_array_equal(redrawn, _filled(mask))
-
-
-def test_polygons_of_an_empty_mask_are_empty_and_min_points_is_checked():
-    assert lab.polygons(np.zeros((4, 4), bool)) == []
+def test_the_hull_of_an_empty_mask_is_empty():
     assert lab.convex_hull(np.zeros((4, 4), bool)) == []
-    with pytest.raises(ValueError, match="min_points"):
-        lab.polygons(np.ones((4, 4), bool), min_points=2)
-
-
-def test_a_single_pixel_becomes_its_square():
-    mask = np.zeros((5, 5), bool)
-    mask[4, 0] = True
-    assert lab.polygons(mask) == [[0.0, 4.0, 0.0, 5.0, 1.0, 5.0, 1.0, 4.0]]

@@ -1,0 +1,83 @@
+"""The dataset as Ultralytics reads a YOLO segmentation dataset: OUT/<name>/yolo/ (CONTRACT.md).
+
+    yolo/data.yaml                                  path (absolute), train, val, test, names
+    yolo/images/{split}/<date>/<photo>              linked to dataset/images/{split}/<date>/<photo>
+    yolo/labels/{split}/<date>/<photo stem>.txt     "class x1 y1 x2 y2 ..." per part of each label
+
+Ultralytics finds a photo's labels by replacing the last ``/images/`` of its path with ``/labels/`` and
+its extension with ``.txt``, so labels mirror images, date folders included. Class ids count from 0 in
+the category order of the COCO files (their ids ascending). Polygons pass through the centres of the
+boundary pixels (labels.polygon_tracing): ``cv2.fillPoly`` of each line, times the image's width and
+height, gives the element's visible mask back. A photo without labels gets an empty file (a background
+image to Ultralytics, not a missing label).
+
+An image is the dataset's own: a hard link to the dataset's copy, or, where the dataset links the
+user's photo (``[dataset] photos = "symlink"``), a link to the same photo; never a hard link to a
+user's photo.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from bimlabel_core.dataset.placement import place_image
+from bimlabel_core.files.atomic_files import write_bytes_atomically
+
+if TYPE_CHECKING:
+    from bimlabel_core.labels.element_labels import ElementLabel
+
+YOLO = "yolo"
+"""OUT/<name>/yolo: the YOLO dataset, beside dataset/."""
+
+
+def label_path(split: str, file_name: str) -> str:
+    """The label file of a photo, relative to yolo/: labels/<split>/<file_name without its extension>.txt."""
+    stem, _ = os.path.splitext(file_name)
+    return f"labels/{split}/{stem}.txt"
+
+
+class YoloWriter:
+    """Writes yolo/ (under a staging folder) photo by photo; data.yaml last, by close()."""
+
+    def __init__(self, root: str | Path, final_root: str | Path, names: Sequence[str], class_of: Mapping[int, int],
+                 splits: Sequence[str]):
+        """root: where to write; final_root: where the folder will lie (data.yaml's `path`); names: the
+        class names in class order; class_of: COCO category id -> class id."""
+        self.root, self.final_root = Path(root), Path(final_root)
+        self._names, self._class_of, self._splits = list(names), dict(class_of), list(splits)
+        for split in self._splits:
+            (self.root / "images" / split).mkdir(parents=True, exist_ok=True)
+            (self.root / "labels" / split).mkdir(parents=True, exist_ok=True)
+
+    def add_photo(self, split: str, file_name: str, dataset_image: Path, width_px: int, height_px: int,
+                  labels: Sequence[tuple[int, ElementLabel]]) -> None:
+        """One photo: its image (linked to dataset_image) and its label file. labels: (COCO category id,
+        visible mask) pairs, in annotation order; a category not listed in the COCO files is an error."""
+        from bimlabel_core.labels.polygon_tracing import yolo_segment_lines  # numba and OpenCV: only here
+
+        lines = []
+        for category_id, label in labels:
+            if category_id not in self._class_of:
+                raise ValueError(f"{file_name}: category id {category_id} is not one of the YOLO classes")
+            lines += yolo_segment_lines(self._class_of[category_id], label, width_px, height_px)
+        path = self.root / label_path(split, file_name)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("".join(line + "\n" for line in lines), encoding="ascii")
+        image = self.root / "images" / split / file_name
+        if dataset_image.is_symlink():
+            place_image(os.readlink(dataset_image), image, "symlink")
+        else:
+            place_image(dataset_image, image, "link")
+
+    def close(self) -> Path:
+        """Write data.yaml; returns its path."""
+        lines = [f"path: {json.dumps(str(self.final_root.absolute()))}"]
+        lines += [f"{split}: {json.dumps(f'images/{split}')}" for split in self._splits]
+        lines.append(f"nc: {len(self._names)}")
+        lines.append("names:")
+        lines += [f"  {k}: {json.dumps(name)}" for k, name in enumerate(self._names)]
+        return write_bytes_atomically(self.root / "data.yaml", ("\n".join(lines) + "\n").encode("utf-8"))
