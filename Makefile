@@ -4,6 +4,9 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 OUT    ?= out
+# The ML tools the tests read the output with (Datumaro, supervision, ultralytics), in an environment of
+# their own: they need other OpenCV builds than bimlabel's (tests/ml_tools/requirements.txt).
+ML_TOOLS := .venv-mltools
 
 .PHONY: demo test bench lint clean constraints
 
@@ -16,7 +19,11 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 demo: $(VENV)/.installed
 	$(VENV)/bin/bimlabel demo --out $(OUT)
 
-test: $(VENV)/.installed
+$(ML_TOOLS)/.installed: tests/ml_tools/requirements.txt tests/ml_tools/install.sh
+	sh tests/ml_tools/install.sh $(ML_TOOLS) $(PYTHON) || \
+	  echo "WARNING: the ML tools could not be installed in $(ML_TOOLS); the tests that read the output with them skip"
+
+test: $(VENV)/.installed $(ML_TOOLS)/.installed
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
@@ -36,4 +43,4 @@ constraints:
 	mv constraints.txt.new constraints.txt
 
 clean:
-	rm -rf $(VENV) $(OUT) .pytest_cache .ruff_cache
+	rm -rf $(VENV) $(ML_TOOLS) $(OUT) .pytest_cache .ruff_cache

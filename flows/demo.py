@@ -7,8 +7,10 @@ from pathlib import Path
 
 def run_demo(out: Path, quiet: bool = False) -> tuple[dict, dict]:
     """Returns (the labelling report of the SfM site, the validation summary); writes
-    OUT/demo/report/validation.json. The generated site is reused when OUT/demo-site is complete."""
+    OUT/demo/report/validation.json (and report/index.html with it). The generated site is reused when
+    OUT/demo-site is complete."""
     from bimlabel_core.dataset.writer import read_dataset
+    from bimlabel_core.reports.html_report import write_html_report
     from bimlabel_core.synth.demo_site import make_demo_site
     from bimlabel_core.validation.report import write_validation_report
     from bimlabel_core.validation.validate import validate_labels
@@ -26,4 +28,5 @@ def run_demo(out: Path, quiet: bool = False) -> tuple[dict, dict]:
     folder = out / report["site"] / "report"
     write_validation_report(result, folder, out / report["site"] / "dataset", out / truth["site"] / "dataset",
                             auto=auto, manual=manual)
+    write_html_report(out / report["site"])  # again, now with the p_o / IoU histograms of the validation
     return report, result.summary()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from prefect import task
+from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
 from bimlabel_core.files.atomic_files import write_bytes_atomically
@@ -35,7 +35,7 @@ def write_visibility(model_folder: str, manifests: list[dict], site_out: str) ->
         reports.append(report)
     if reports:
         write_visibility_summary(reports, folder)
-    return [dict(r.counts, observation=r.observation) for r in reports]
+    return [dict(r.counts, observation=r.observation, detection_data=r.detection_data) for r in reports]
 
 
 @task(cache_policy=NO_CACHE, task_run_name="clashes")
@@ -64,21 +64,41 @@ def write_clashes(model_folder: str, manifests: list[dict], site_out: str) -> in
 
 @task(cache_policy=NO_CACHE, task_run_name="report")
 def write_report(report: dict, site_out: str) -> dict:
+    """report/run.json and run.md, then report/index.html (the one page to open: charts, validation,
+    overlays); Prefect artifacts that link the page."""
     folder = Path(site_out) / "report"
     folder.mkdir(parents=True, exist_ok=True)
     for name, text in (("run.json", json.dumps(report, indent=1, sort_keys=True) + "\n"),
                        ("run.md", report_markdown(report))):
         write_bytes_atomically(folder / name, text.encode())
+    page = write_html_page(site_out)
     try:
-        from prefect.artifacts import create_markdown_artifact, create_table_artifact
+        from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_table_artifact
 
         key = f"bimlabel-{report['site'].replace('_', '-')}"
-        create_markdown_artifact(key=key, markdown=report_markdown(report), description="bimlabel run")
+        markdown = report_markdown(report)
+        if page is not None:
+            markdown += f"\nReport page: [{page.as_uri()}]({page.as_uri()})\n"
+        create_markdown_artifact(key=key, markdown=markdown, description="bimlabel run")
         observations, categories = report_tables(report)
         create_table_artifact(key=f"{key}-observations", table=observations,
                               description="photos, labels and failures per observation")
         if categories:
             create_table_artifact(key=f"{key}-categories", table=categories, description="labels per category")
+        if page is not None:
+            create_link_artifact(key=f"{key}-page", link=page.as_uri(), link_text="report/index.html",
+                                 description="the run's report page (a file on the machine that ran it)")
     except Exception:  # an artifact is a courtesy to the UI; the files above are the report
         pass
     return report
+
+
+def write_html_page(site_out: str) -> Path | None:
+    """report/index.html, or None (and a warning) when it cannot be written: the page never fails a run."""
+    from bimlabel_core.reports.html_report import write_html_report
+
+    try:
+        return write_html_report(Path(site_out).absolute())
+    except Exception as exc:  # the run's files are written; the page is only a view of them
+        get_run_logger().warning("report/index.html not written: %s: %s", type(exc).__name__, exc)
+        return None

@@ -1,6 +1,6 @@
 """The dataset as Ultralytics reads a YOLO segmentation dataset: OUT/<name>/yolo/ (CONTRACT.md).
 
-    yolo/data.yaml                                  path (absolute), train, val, test, names
+    yolo/data.yaml                                  path (absolute), train, val, test, nc, names
     yolo/images/{split}/<date>/<photo>              linked to dataset/images/{split}/<date>/<photo>
     yolo/labels/{split}/<date>/<photo stem>.txt     "class x1 y1 x2 y2 ..." per part of each label
 
@@ -48,8 +48,9 @@ class YoloWriter:
         """root: where to write; final_root: where the folder will lie (data.yaml's `path`); names: the
         class names in class order; class_of: COCO category id -> class id."""
         self.root, self.final_root = Path(root), Path(final_root)
-        self._names, self._class_of, self._splits = list(names), dict(class_of), list(splits)
-        for split in self._splits:
+        self._names, self._class_of = list(names), dict(class_of)
+        self._photos = dict.fromkeys(splits, 0)
+        for split in self._photos:
             (self.root / "images" / split).mkdir(parents=True, exist_ok=True)
             (self.root / "labels" / split).mkdir(parents=True, exist_ok=True)
 
@@ -64,6 +65,7 @@ class YoloWriter:
             if category_id not in self._class_of:
                 raise ValueError(f"{file_name}: category id {category_id} is not one of the YOLO classes")
             lines += yolo_segment_lines(self._class_of[category_id], label, width_px, height_px)
+        self._photos[split] += 1
         path = self.root / label_path(split, file_name)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text("".join(line + "\n" for line in lines), encoding="ascii")
@@ -74,9 +76,10 @@ class YoloWriter:
             place_image(dataset_image, image, "link")
 
     def close(self) -> Path:
-        """Write data.yaml; returns its path."""
+        """Write data.yaml; returns its path. A split without photos is named with no folder (null), as
+        Ultralytics skips it then (an empty folder it refuses)."""
         lines = [f"path: {json.dumps(str(self.final_root.absolute()))}"]
-        lines += [f"{split}: {json.dumps(f'images/{split}')}" for split in self._splits]
+        lines += [f"{split}: {json.dumps(f'images/{split}' if n else None)}" for split, n in self._photos.items()]
         lines.append(f"nc: {len(self._names)}")
         lines.append("names:")
         lines += [f"  {k}: {json.dumps(name)}" for k, name in enumerate(self._names)]

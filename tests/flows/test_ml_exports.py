@@ -4,6 +4,7 @@ COCO polygons that OpenCV fills back to the masks, and no category without label
 import json
 import os
 import shutil
+import subprocess
 from pathlib import Path
 
 import cv2
@@ -90,3 +91,71 @@ def test_a_category_no_label_has_is_not_listed_and_ids_stay_those_of_the_categor
         assert [(c["id"], c["name"]) for c in document["categories"]] == listed
     used = {a["category_id"] for d in documents.values() for a in d["annotations"]}
     assert used == {i for i, _ in listed}
+
+
+# --- the tools' own importers, in their own environment (tests/ml_tools) ------------------------------
+
+ML_TOOLS_PYTHON = Path(__file__).resolve().parents[2] / ".venv-mltools" / "bin" / "python"
+READ_OUTPUT = Path(__file__).resolve().parents[1] / "ml_tools" / "read_output.py"
+
+
+def _read_with(tool: str, out: Path) -> dict:
+    if not (ML_TOOLS_PYTHON.parent.parent / ".installed").is_file():
+        pytest.skip(f"the ML tools' environment {ML_TOOLS_PYTHON.parent.parent} is not installed "
+                    "(make test installs it; tests/ml_tools/install.sh)")
+    result = subprocess.run([str(ML_TOOLS_PYTHON), str(READ_OUTPUT), tool, str(out)], capture_output=True,
+                            text=True, timeout=600, env={**os.environ, "YOLO_OFFLINE": "1"})
+    assert result.returncode == 0, result.stderr[-3000:]
+    line = next(x for x in result.stdout.splitlines() if x.startswith("RESULT "))
+    return json.loads(line[len("RESULT "):])
+
+
+def _coco_view(out: Path) -> dict[str, list]:
+    """Per "<split>/<file_name>": [GlobalId, category, pixels] of every annotation, sorted."""
+    view = {}
+    for split, document in _documents(out).items():
+        names = {c["id"]: c["name"] for c in document["categories"]}
+        for image in document["images"]:
+            view[f"{split}/{image['file_name']}"] = sorted(
+                [a["ifc_guid"], names[a["category_id"]], a["area"]] for a in document["annotations"]
+                if a["image_id"] == image["id"])
+    return view
+
+
+@pytest.mark.parametrize("output", ["rle", "polygon"])
+def test_datumaro_imports_the_dataset_as_it_is_with_every_global_id(output, clean_run, exported):
+    out = clean_run[0] / "demo_truth" if output == "rle" else exported
+    found = _read_with("datumaro", out)
+    coco_view = _coco_view(out)
+    assert found["images"].keys() == coco_view.keys() and sum(map(len, coco_view.values())) > 20
+    masks = 0
+    for key, annotations in coco_view.items():
+        assert [a[:2] for a in found["images"][key]] == [a[:2] for a in annotations]
+        for (_, _, px), (_, _, area) in zip(found["images"][key], annotations, strict=True):
+            assert px in (None, area)  # polygons or, for a mask with a hole, RLE
+            masks += px is not None
+    annotations = sum(map(len, coco_view.values()))
+    assert masks == annotations if output == "rle" else 0 < masks < annotations
+
+
+@pytest.mark.parametrize("output", ["rle", "polygon"])
+def test_supervision_reads_every_mask_of_every_split(output, clean_run, exported):
+    """supervision fills COCO polygons with OpenCV: they give the masks back, pixel for pixel."""
+    out = clean_run[0] / "demo_truth" if output == "rle" else exported
+    found = _read_with("supervision", out)
+    assert found["images"] == {k: sorted([name, px] for _, name, px in v) for k, v in _coco_view(out).items()}
+
+
+def test_ultralytics_scans_the_yolo_folder_with_no_corrupt_or_missing_label(exported):
+    found = _read_with("ultralytics", exported)
+    documents = _documents(exported)
+    assert found["names"] == {str(k): c["name"] for k, c in enumerate(documents["train"]["categories"])}
+    for split, document in documents.items():
+        if not document["images"]:
+            assert split not in found["splits"]  # data.yaml names no folder for it: ultralytics skips it
+            continue
+        scan = found["splits"][split]
+        labelled = len({a["image_id"] for a in document["annotations"]})
+        assert (scan["corrupt"], scan["missing"], scan["msgs"]) == (0, 0, [])
+        assert (scan["found"], scan["empty"], scan["total"]) == (labelled, len(document["images"]) - labelled,
+                                                                 len(document["images"]))

@@ -6,8 +6,11 @@ import pyarrow.parquet as pq
 import pytest
 
 from bimlabel_core.reports.visibility_report import (
+    COLOURS_BGR,
+    NO_DETECTION_VERDICTS,
     VERDICTS,
     bar_chart,
+    has_detection_data,
     visibility_report,
     write_visibility_report,
     write_visibility_summary,
@@ -34,7 +37,9 @@ def test_built_elements_get_detected_explained_or_suspicious():
         "beam-detected-hidden": "detected"}
     assert (rows["wall-seen"]["photos_visible"], rows["wall-seen"]["max_visible_px"]) == (2, 1200)
     assert rows["wall-seen"]["total_visible_px"] == 1500 and rows["wall-hidden"]["photos_visible"] == 0
-    assert report.counts == {"detected": 2, "explained": 1, "suspicious": 1, "built": 4, "photos": 2}
+    assert report.counts == {"detected": 2, "explained": 1, "suspicious": 1, "visible": 0, "not_visible": 0,
+                             "built": 4, "photos": 2}
+    assert report.detection_data and report.table.column("detection_data").to_pylist() == [True] * 4
 
 
 def test_a_minimum_visible_area_turns_a_glimpse_into_not_visible():
@@ -70,8 +75,6 @@ def test_the_report_is_written_as_parquet_csv_markdown_and_a_bar_chart(tmp_path)
 
 
 def _colour(verdict):
-    from bimlabel_core.reports.visibility_report import COLOURS_BGR
-
     return COLOURS_BGR[verdict]
 
 
@@ -99,3 +102,68 @@ def test_the_chart_is_redrawn_only_when_the_counts_it_shows_change(tmp_path):
     paths["png"].unlink()
     write_visibility_report(_report(), folder)  # a missing chart is drawn
     assert paths["png"].read_bytes() == chart
+
+
+def _unchecked(observation="2015-09-11", **kwargs):
+    """The observation of _report without as-built data: nothing detected, because nothing checked."""
+    return visibility_report(observation, IDS, BUILT, [False] * 5, VISIBLE, ifc_classes=["IfcWall"] * 5,
+                             categories=["wall", "wall", "slab", "column", "beam"], **kwargs)
+
+
+def test_without_detection_data_built_elements_are_visible_or_not_never_suspicious():
+    report = _unchecked(detection_data=False)
+    rows = {r["global_id"]: r["verdict"] for r in report.table.to_pylist()}
+    assert rows == {"wall-seen": "visible", "wall-hidden": "not_visible", "slab-seen": "visible",
+                    "beam-detected-hidden": "not_visible"}
+    assert not report.detection_data and report.verdicts == NO_DETECTION_VERDICTS
+    assert report.counts == {"detected": 0, "explained": 0, "suspicious": 0, "visible": 2, "not_visible": 2,
+                             "built": 4, "photos": 2}
+    assert report.table.column("detection_data").to_pylist() == [False] * 4
+
+
+def test_nothing_detected_means_no_detection_data_unless_the_caller_knows_the_check_ran():
+    assert not _unchecked().detection_data  # the default: detected alone cannot tell, so nothing is suspicious
+    checked = _unchecked(detection_data=True)  # the check ran and confirmed none
+    assert checked.counts["suspicious"] == 2 and checked.counts["explained"] == 2
+    assert _report().detection_data  # something detected: there was a check
+    with pytest.raises(ValueError, match="2015-06-26: built elements are detected, yet detection_data is False"):
+        _report(detection_data=False)
+
+
+def test_detection_data_is_an_as_built_status_among_the_states_reasons():
+    assert has_detection_data(["due", "built", "not_due"])  # an as-built row, even if nothing is detected
+    assert has_detection_data(["detected"]) and has_detection_data(["not_built", "due"])
+    assert not has_detection_data(["due", "not_due", "no_schedule", "unscheduled", "temporary_on_site"])
+    assert not has_detection_data([])
+
+
+def test_the_markdown_and_chart_say_when_an_observation_has_no_detection_data(tmp_path):
+    reports = [_report("2015-06-26"), _unchecked("2015-09-11", detection_data=False)]
+    paths = write_visibility_summary(reports, tmp_path)
+    markdown = paths["md"].read_text()
+    assert "| 2015-06-26 | 2 | 4 | 2 | 1 | 1 |" in markdown  # the checked one as before
+    assert "| 2015-09-11 | 2 | 4 | no as-built detection data | 2 | 2 |" in markdown
+    assert "2015-09-11: suspicious" not in markdown
+    assert pq.read_table(paths["parquet"]).column("detection_data").to_pylist() == [True] * 4 + [False] * 4
+    image = cv2.imread(str(paths["png"]))
+    for verdict in VERDICTS + NO_DETECTION_VERDICTS:  # both sets of bars and their legend
+        assert np.any(np.all(image == np.array(_colour(verdict), np.uint8), axis=2)), verdict
+    only_unchecked = bar_chart([reports[1]])
+    for verdict in ("detected", "suspicious"):  # no such bars or legend entries (grey is also anti-aliased text)
+        assert not np.any(np.all(only_unchecked == np.array(_colour(verdict), np.uint8), axis=2)), verdict
+
+
+def test_the_chart_has_a_title_and_both_axis_labels():
+    image = bar_chart([_report()])
+    dark = np.all(image < 100, axis=2)
+    assert dark[5:30, 10:300].any()  # the title above the plot
+    assert dark[100:250, 5:30].any()  # the y axis label, turned, left of the ticks
+    assert dark[image.shape[0] - 60:image.shape[0] - 35].any()  # the x axis label under the observations
+
+
+def test_a_chart_drawn_by_an_earlier_version_is_redrawn_once(tmp_path):
+    paths = write_visibility_report(_report(), tmp_path)
+    paths["md"].write_text(paths["md"].read_text().replace("<!-- chart style 2 -->", "").rstrip() + "\n")
+    paths["png"].write_bytes(b"an old chart")
+    write_visibility_report(_report(), tmp_path)
+    assert cv2.imread(str(paths["png"])) is not None
