@@ -50,6 +50,7 @@ class YoloWriter:
         self.root, self.final_root = Path(root), Path(final_root)
         self._names, self._class_of = list(names), dict(class_of)
         self._photos = dict.fromkeys(splits, 0)
+        self._label_of: dict[str, str] = {}  # label file -> the photo it is for
         for split in self._photos:
             (self.root / "images" / split).mkdir(parents=True, exist_ok=True)
             (self.root / "labels" / split).mkdir(parents=True, exist_ok=True)
@@ -65,8 +66,18 @@ class YoloWriter:
             if category_id not in self._class_of:
                 raise ValueError(f"{file_name}: category id {category_id} is not one of the YOLO classes")
             lines += yolo_segment_lines(self._class_of[category_id], label, width_px, height_px)
+        if "images" in Path(file_name).parts[:-1]:
+            raise ValueError(f"photo {file_name} lies in a folder named 'images': Ultralytics would look for its "
+                             "labels under that folder, not in yolo/labels/; rename the folder, or set "
+                             "[dataset] yolo = false")
         self._photos[split] += 1
-        path = self.root / label_path(split, file_name)
+        label_file = label_path(split, file_name)
+        other = self._label_of.setdefault(label_file, file_name)
+        if other != file_name:
+            raise ValueError(f"photos {other} and {file_name} would share the YOLO label file {label_file} "
+                             "(Ultralytics finds labels by the photo's name without its extension): rename one "
+                             "of them, or set [dataset] yolo = false")
+        path = self.root / label_file
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text("".join(line + "\n" for line in lines), encoding="ascii")
         image = self.root / "images" / split / file_name

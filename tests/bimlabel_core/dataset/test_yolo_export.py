@@ -14,7 +14,7 @@ from pycocotools import mask as mask_utils
 
 from bimlabel_core.dataset.writer import DatasetSettings, read_dataset, write_dataset
 from bimlabel_core.labels import coco
-from tests.bimlabel_core.dataset.test_dataset_writer import CATEGORIES, _manifests
+from tests.bimlabel_core.dataset.test_dataset_writer import CATEGORIES, _manifests, _write_batch
 
 pytestmark = pytest.mark.filterwarnings("ignore:__array__ implementation:DeprecationWarning")
 
@@ -113,3 +113,20 @@ def test_categories_without_labels_are_left_out_with_the_others_ids_kept_unless_
     # the same labels, the same ids, in either listing
     every_label = read_dataset(kept / "dataset")["annotations"]
     assert [a["category_id"] for a in labels] == [a["category_id"] for a in every_label]
+
+
+def test_photos_ultralytics_would_find_the_wrong_labels_for_are_refused_naming_them(tmp_path):
+    photos = tmp_path / "photos" / "2015-06-26"
+    photos.mkdir(parents=True)
+    batch = _write_batch(tmp_path / "batches" / "b", photos, ["IMG_000.jpg", "IMG_000.png"])
+    manifests = [{"date": "2015-06-26", "images_dir": str(photos), "batches": [str(batch)]}]
+    settings = DatasetSettings(categories=CATEGORIES, yolo=True, ratios=(1.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match=r"photos 2015-06-26/IMG_000.jpg and 2015-06-26/IMG_000.png would share "
+                                         r"the YOLO label file labels/train/2015-06-26/IMG_000.txt"):
+        write_dataset("demo", manifests, settings, tmp_path / "out")
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == []  # nothing half-written
+    nested = _write_batch(tmp_path / "batches" / "n", photos, ["images/IMG_001.jpg"])
+    manifests = [{"date": "2015-06-26", "images_dir": str(photos), "batches": [str(nested)]}]
+    with pytest.raises(ValueError, match=r"photo 2015-06-26/images/IMG_001.jpg lies in a folder named 'images'"):
+        write_dataset("demo", manifests, settings, tmp_path / "out")
+    write_dataset("demo", manifests, DatasetSettings(categories=CATEGORIES, ratios=(1.0, 0.0, 0.0)), tmp_path / "out")
