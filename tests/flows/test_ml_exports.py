@@ -4,8 +4,8 @@ COCO polygons that OpenCV fills back to the masks, and no category without label
 import json
 import os
 import shutil
-import subprocess
 from pathlib import Path
+from urllib.parse import unquote
 
 import cv2
 import numpy as np
@@ -13,6 +13,7 @@ import pytest
 import yaml
 
 from tests.flows.test_label_site import bimlabel
+from tests.ml_tools.tools import chromium, read_with
 
 SPLITS = ("train", "val", "test")
 
@@ -95,21 +96,6 @@ def test_a_category_no_label_has_is_not_listed_and_ids_stay_those_of_the_categor
 
 # --- the tools' own importers, in their own environment (tests/ml_tools) ------------------------------
 
-ML_TOOLS_PYTHON = Path(__file__).resolve().parents[2] / ".venv-mltools" / "bin" / "python"
-READ_OUTPUT = Path(__file__).resolve().parents[1] / "ml_tools" / "read_output.py"
-
-
-def _read_with(tool: str, out: Path) -> dict:
-    if not (ML_TOOLS_PYTHON.parent.parent / ".installed").is_file():
-        pytest.skip(f"the ML tools' environment {ML_TOOLS_PYTHON.parent.parent} is not installed "
-                    "(make test installs it; tests/ml_tools/install.sh)")
-    result = subprocess.run([str(ML_TOOLS_PYTHON), str(READ_OUTPUT), tool, str(out)], capture_output=True,
-                            text=True, timeout=600, env={**os.environ, "YOLO_OFFLINE": "1"})
-    assert result.returncode == 0, result.stderr[-3000:]
-    line = next(x for x in result.stdout.splitlines() if x.startswith("RESULT "))
-    return json.loads(line[len("RESULT "):])
-
-
 def _coco_view(out: Path) -> dict[str, list]:
     """Per "<split>/<file_name>": [GlobalId, category, pixels] of every annotation, sorted."""
     view = {}
@@ -125,7 +111,7 @@ def _coco_view(out: Path) -> dict[str, list]:
 @pytest.mark.parametrize("output", ["rle", "polygon"])
 def test_datumaro_imports_the_dataset_as_it_is_with_every_global_id(output, clean_run, exported):
     out = clean_run[0] / "demo_truth" if output == "rle" else exported
-    found = _read_with("datumaro", out)
+    found = read_with("datumaro", out)
     coco_view = _coco_view(out)
     assert found["images"].keys() == coco_view.keys() and sum(map(len, coco_view.values())) > 20
     masks = 0
@@ -142,12 +128,12 @@ def test_datumaro_imports_the_dataset_as_it_is_with_every_global_id(output, clea
 def test_supervision_reads_every_mask_of_every_split(output, clean_run, exported):
     """supervision fills COCO polygons with OpenCV: they give the masks back, pixel for pixel."""
     out = clean_run[0] / "demo_truth" if output == "rle" else exported
-    found = _read_with("supervision", out)
+    found = read_with("supervision", out)
     assert found["images"] == {k: sorted([name, px] for _, name, px in v) for k, v in _coco_view(out).items()}
 
 
 def test_ultralytics_scans_the_yolo_folder_with_no_corrupt_or_missing_label(exported):
-    found = _read_with("ultralytics", exported)
+    found = read_with("ultralytics", exported)
     documents = _documents(exported)
     assert found["names"] == {str(k): c["name"] for k, c in enumerate(documents["train"]["categories"])}
     for split, document in documents.items():
@@ -159,3 +145,13 @@ def test_ultralytics_scans_the_yolo_folder_with_no_corrupt_or_missing_label(expo
         assert (scan["corrupt"], scan["missing"], scan["msgs"]) == (0, 0, [])
         assert (scan["found"], scan["empty"], scan["total"]) == (labelled, len(document["images"]) - labelled,
                                                                  len(document["images"]))
+
+
+def test_the_report_page_of_a_real_run_opens_in_a_browser_with_every_image_and_link(exported):
+    seen = read_with("browser", exported / "report" / "index.html", chromium())
+    assert seen["title"] == "bimlabel report: demo_truth" and seen["errors"] == [] and seen["failed"] == []
+    assert len(seen["images"]) >= 4 and all(width > 0 for _, width in seen["images"]), seen["images"]
+    for href in seen["links"]:
+        if not href.startswith("#"):
+            assert (exported / "report" / unquote(href)).resolve().is_file(), href
+    assert seen["charts"] >= 2

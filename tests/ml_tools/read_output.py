@@ -2,6 +2,7 @@
 
 Run in the tools' environment (.venv-mltools, install.sh), not in bimlabel's:
     python tests/ml_tools/read_output.py datumaro|supervision|ultralytics OUT/<name>
+    python tests/ml_tools/read_output.py browser OUT/<name>/report/index.html CHROMIUM
 Per image (keyed "<split>/<file_name>"): the GlobalIds and pixel counts of its masks as the tool holds
 them; for ultralytics the label scan that training does (found, missing, empty, corrupt per split).
 """
@@ -82,7 +83,35 @@ def ultralytics_view(out: Path) -> dict:
     return report
 
 
+def browser_view(page_file: Path, chromium: str) -> dict:
+    """The page opened in headless Chromium (Playwright): its title, every image's natural width once all
+    have loaded, the charts, and the errors and failed requests on the way."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=chromium, headless=True, args=["--no-sandbox"])
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            errors, failed = [], []
+            page.on("pageerror", lambda exc: errors.append(str(exc)))
+            page.on("requestfailed", lambda request: failed.append(request.url))
+            page.goto(page_file.as_uri())
+            page.wait_for_load_state("load")
+            page.evaluate("Array.from(document.images).forEach(i => { i.loading = 'eager'; })")  # no lazy waits
+            page.wait_for_function("Array.from(document.images).every(i => i.complete)", timeout=60_000)
+            images = page.evaluate("Array.from(document.images).map(i => [i.getAttribute('src'), i.naturalWidth])")
+            links = page.evaluate("Array.from(document.links).map(a => a.getAttribute('href'))")
+            return {"title": page.title(), "images": images, "links": links, "errors": errors, "failed": failed,
+                    "charts": page.evaluate("document.querySelectorAll('svg.chart').length"),
+                    "height_px": page.evaluate("document.body.scrollHeight")}
+        finally:
+            browser.close()
+
+
 if __name__ == "__main__":
-    tool, folder = sys.argv[1], Path(sys.argv[2]).resolve()
-    view = {"datumaro": datumaro_view, "supervision": supervision_view, "ultralytics": ultralytics_view}[tool]
-    print("RESULT " + json.dumps(view(folder), sort_keys=True))
+    tool, path = sys.argv[1], Path(sys.argv[2]).resolve()
+    if tool == "browser":
+        view = browser_view(path, sys.argv[3])
+    else:
+        view = {"datumaro": datumaro_view, "supervision": supervision_view, "ultralytics": ultralytics_view}[tool](path)
+    print("RESULT " + json.dumps(view, sort_keys=True))

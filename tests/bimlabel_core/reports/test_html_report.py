@@ -23,6 +23,7 @@ from bimlabel_core.reports.visibility_report import (
 )
 from bimlabel_core.validation.report import write_validation_report
 from bimlabel_core.validation.validate import LabelRow, ValidationResult
+from tests.ml_tools.tools import chromium, read_with
 
 CATEGORIES = [{"id": 1, "name": "wall", "supercategory": "element"},
               {"id": 2, "name": "slab", "supercategory": "element"},
@@ -305,37 +306,12 @@ def test_the_stream_keeps_only_the_chosen_images_and_their_annotations_in_either
 
 # --- in a browser -----------------------------------------------------------------------------------------
 
-def _chromium():
-    """Playwright's sync API and a launched headless Chromium, or a skip saying what is missing."""
-    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install "
-                                   "playwright; playwright install chromium)")
-    manager = sync_api.sync_playwright().start()
-    try:
-        return manager, manager.chromium.launch(headless=True)
-    except Exception as exc:  # no browser downloaded: `playwright install chromium`
-        manager.stop()
-        pytest.skip(f"playwright's Chromium cannot start ({type(exc).__name__}: {str(exc).splitlines()[0]})")
-
-
 def test_the_page_renders_in_a_browser_with_every_image_loaded(site_out):
     path = write_html_report(site_out)
-    manager, browser = _chromium()
-    try:
-        page = browser.new_page()
-        errors = []
-        page.on("pageerror", lambda exc: errors.append(str(exc)))
-        page.goto(path.as_uri())
-        page.wait_for_load_state("load")
-        for img in page.query_selector_all("img"):
-            img.scroll_into_view_if_needed()  # lazy images load once near the viewport
-        page.wait_for_function("Array.from(document.images).every(i => i.complete)")
-        widths = page.evaluate("Array.from(document.images).map(i => [i.getAttribute('src'), i.naturalWidth])")
-        assert widths and all(width > 0 for _, width in widths), widths
-        assert page.evaluate("document.querySelectorAll('svg.chart').length") == 5
-        assert page.title() == "bimlabel report: demo" and errors == []
-    finally:
-        browser.close()
-        manager.stop()
+    seen = read_with("browser", path, chromium())
+    assert seen["title"] == "bimlabel report: demo" and seen["errors"] == [] and seen["failed"] == []
+    assert seen["images"] and all(width > 0 for _, width in seen["images"]), seen["images"]
+    assert seen["charts"] == 5 and seen["height_px"] > 1000
 
 
 def test_a_visibility_table_from_before_the_detection_data_column_counts_as_checked(site_out):
