@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 
@@ -28,5 +29,9 @@ def run_demo(out: Path, quiet: bool = False) -> tuple[dict, dict]:
     folder = out / report["site"] / "report"
     write_validation_report(result, folder, out / report["site"] / "dataset", out / truth["site"] / "dataset",
                             auto=auto, manual=manual)
-    write_html_report(out / report["site"])  # again, now with the p_o / IoU histograms of the validation
+    try:  # again, now with the p_o / IoU histograms of the validation; the page never fails a run
+        write_html_report(out / report["site"])
+    except Exception as exc:  # noqa: BLE001 (the demo's files are written; the page is only a view of them)
+        print(f"bimlabel demo: warning: report/index.html not rewritten: {type(exc).__name__}: {exc}",
+              file=sys.stderr)
     return report, result.summary()

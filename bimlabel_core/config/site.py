@@ -39,7 +39,7 @@ ENV_NAME_PATTERN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _URL_PATTERN = re.compile(r"([A-Za-z][A-Za-z0-9+.-]*)://")
 _DATE_PATTERN = re.compile(r"\d{4}-\d{2}-\d{2}")
 
-SegmentationFormat = Literal["rle", "polygon"]
+SegmentationFormat = Literal["rle", "polygon", "polygon_pycocotools"]
 """How an annotation's mask is written: compressed RLE (the contract's) or polygons."""
 SplitBy = Literal["image", "observation"]
 """What a split places: each photo on its own, or all photos of an observation date together."""
@@ -137,8 +137,10 @@ class LabelSettings:
     min_visib_fract: float = 0.0
     """...and at least this ``visib_fract`` (visible / full projected pixels, in and outside the frame)."""
     segmentation_format: SegmentationFormat = "rle"
-    """'rle' (compressed RLE, the contract's default) or 'polygon' (a polygon per part through its boundary
-    pixels' centres, which cv2.fillPoly fills back to the mask; a mask with a hole stays RLE)."""
+    """'rle' (compressed RLE, the contract's default), 'polygon' (a polygon per part through its boundary
+    pixels' centres, which cv2.fillPoly fills back to the mask: ultralytics, supervision) or
+    'polygon_pycocotools' (around the pixels' corners, which pycocotools fills back to the mask: Detectron2,
+    MMDetection); a mask with a hole stays RLE either way."""
     crops: bool = False
     """Also write a classification crop per label (OUT/<name>/crops/<category>/); decodes every photo."""
 

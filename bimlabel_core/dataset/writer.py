@@ -42,7 +42,7 @@ from bimlabel_core.config.site import (
     SplitSettings,
 )
 from bimlabel_core.dataset.placement import PlaceMode, is_copy_of, place_image
-from bimlabel_core.dataset.yolo_export import YOLO, YoloWriter, label_path
+from bimlabel_core.dataset.yolo_export import YOLO, YoloWriter, check_photo_names, label_path, point_data_yaml_at
 from bimlabel_core.files.atomic_files import (
     replace_folder,
     temporary_name,
@@ -122,6 +122,8 @@ def write_dataset(site: str, observations: list[dict], settings: DatasetSettings
     inputs_file = site_out / "cache" / INPUTS_FILE
     current = _current_summary(site_out, inputs_file, inputs)
     if current is not None:
+        if settings.yolo:
+            point_data_yaml_at(site_out / YOLO)  # the output folder may have moved since
         return current
     site_out.mkdir(parents=True, exist_ok=True)
     staging = temporary_name(site_out / "staging")
@@ -178,6 +180,8 @@ def _build(site: str, batches: list[_Batch], settings: DatasetSettings, staging:
     from bimlabel_core.labels.coco import CocoFileWriter, category_records, image_record
 
     keys, batch_of = _photo_keys(batches)
+    if settings.yolo:
+        check_photo_names(keys)
     splits = split_indices(keys, [batches[b].date for b in batch_of], settings.ratios, settings.seed,
                            settings.split_by)
     categories = category_records(settings.categories)

@@ -40,6 +40,24 @@ def label_path(split: str, file_name: str) -> str:
     return f"labels/{split}/{stem}.txt"
 
 
+def check_photo_names(file_names: Sequence[str]) -> None:
+    """ValueError naming the photos Ultralytics would read the wrong labels for, whichever split they fall
+    in: two photos of a date that differ only in their extension (one label file), or a photo in a folder
+    named ``images`` (Ultralytics looks for its labels below that folder). `file_names` sorted."""
+    for file_name in file_names:
+        if "images" in Path(file_name).parts[:-1]:
+            raise ValueError(f"photo {file_name} lies in a folder named 'images': Ultralytics would look for its "
+                             "labels under that folder, not in yolo/labels/; rename the folder, or set "
+                             "[dataset] yolo = false")
+    seen: dict[str, str] = {}
+    for file_name in file_names:
+        other = seen.setdefault(os.path.splitext(file_name)[0], file_name)
+        if other != file_name:
+            raise ValueError(f"photos {other} and {file_name} would share a YOLO label file (Ultralytics finds "
+                             "labels by the photo's name without its extension): rename one of them, or set "
+                             "[dataset] yolo = false")
+
+
 class YoloWriter:
     """Writes yolo/ (under a staging folder) photo by photo; data.yaml last, by close()."""
 
@@ -50,7 +68,6 @@ class YoloWriter:
         self.root, self.final_root = Path(root), Path(final_root)
         self._names, self._class_of = list(names), dict(class_of)
         self._photos = dict.fromkeys(splits, 0)
-        self._label_of: dict[str, str] = {}  # label file -> the photo it is for
         for split in self._photos:
             (self.root / "images" / split).mkdir(parents=True, exist_ok=True)
             (self.root / "labels" / split).mkdir(parents=True, exist_ok=True)
@@ -66,17 +83,8 @@ class YoloWriter:
             if category_id not in self._class_of:
                 raise ValueError(f"{file_name}: category id {category_id} is not one of the YOLO classes")
             lines += yolo_segment_lines(self._class_of[category_id], label, width_px, height_px)
-        if "images" in Path(file_name).parts[:-1]:
-            raise ValueError(f"photo {file_name} lies in a folder named 'images': Ultralytics would look for its "
-                             "labels under that folder, not in yolo/labels/; rename the folder, or set "
-                             "[dataset] yolo = false")
         self._photos[split] += 1
         label_file = label_path(split, file_name)
-        other = self._label_of.setdefault(label_file, file_name)
-        if other != file_name:
-            raise ValueError(f"photos {other} and {file_name} would share the YOLO label file {label_file} "
-                             "(Ultralytics finds labels by the photo's name without its extension): rename one "
-                             "of them, or set [dataset] yolo = false")
         path = self.root / label_file
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text("".join(line + "\n" for line in lines), encoding="ascii")
@@ -89,9 +97,30 @@ class YoloWriter:
     def close(self) -> Path:
         """Write data.yaml; returns its path. A split without photos is named with no folder (null), as
         Ultralytics skips it then (an empty folder it refuses)."""
-        lines = [f"path: {json.dumps(str(self.final_root.absolute()))}"]
-        lines += [f"{split}: {json.dumps(f'images/{split}' if n else None)}" for split, n in self._photos.items()]
+        lines = [_path_line(self.final_root)]
+        lines += [f"{split}: {_yaml_string(f'images/{split}' if n else None)}" for split, n in self._photos.items()]
         lines.append(f"nc: {len(self._names)}")
         lines.append("names:")
-        lines += [f"  {k}: {json.dumps(name)}" for k, name in enumerate(self._names)]
-        return write_bytes_atomically(self.root / "data.yaml", ("\n".join(lines) + "\n").encode("utf-8"))
+        lines += [f"  {k}: {_yaml_string(name)}" for k, name in enumerate(self._names)]
+        return write_bytes_atomically(self.root / DATA_YAML, ("\n".join(lines) + "\n").encode("utf-8"))
+
+
+def point_data_yaml_at(root: str | Path) -> None:
+    """Make data.yaml's `path` (its first line) name `root` where the folder now lies, after the output
+    folder moved and its dataset was kept as it was."""
+    path = Path(root) / DATA_YAML
+    first, _, rest = path.read_text(encoding="utf-8").partition("\n")
+    if first != _path_line(Path(root)):
+        write_bytes_atomically(path, (_path_line(Path(root)) + "\n" + rest).encode("utf-8"))
+
+
+DATA_YAML = "data.yaml"
+
+
+def _path_line(root: Path) -> str:
+    return f"path: {_yaml_string(str(root.absolute()))}"
+
+
+def _yaml_string(value: str | None) -> str:
+    """A YAML double-quoted string (JSON's escapes are YAML's), any character kept as it is; null for None."""
+    return json.dumps(value, ensure_ascii=False)

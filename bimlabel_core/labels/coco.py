@@ -26,7 +26,7 @@ from pycocotools import mask as mask_utils
 from bimlabel_core.config.site import LabelSettings, SegmentationFormat
 from bimlabel_core.files.atomic_files import temporary_name, write_bytes_atomically
 from bimlabel_core.labels.element_labels import ElementLabel, RleDict, convex_hull, extract_labels
-from bimlabel_core.labels.polygon_tracing import coco_polygons
+from bimlabel_core.labels.polygon_tracing import coco_polygons, corner_polygons
 
 SUPERCATEGORY = "building_element"
 """The one supercategory of every label category."""
@@ -128,7 +128,8 @@ def annotation_record(label: ElementLabel, *, image_id: int, ann_id: int, catego
 
     segmentation is the compressed RLE of the visible mask, or with segmentation_format="polygon" one
     polygon per part through its boundary pixels' centres (polygon_tracing.coco_polygons: cv2.fillPoly
-    gives the mask back); a mask with a hole keeps its RLE, so area always agrees with it. area and
+    gives the mask back), with "polygon_pycocotools" one around its pixels' corners (corner_polygons:
+    pycocotools gives it back); a mask with a hole keeps its RLE, so area always agrees with it. area and
     px_count_visib are the visible pixels; bbox is [x, y, w, h] as pycocotools.mask.toBbox gives it;
     visib_fract is `visib_fract(area, px_count_all)`; convex_hull is a flat pixel-corner polygon.
     amodal_rle is the unoccluded mask inside the frame, as an RLE or an (h, w) bool mask; bbox_amodal
@@ -142,12 +143,13 @@ def annotation_record(label: ElementLabel, *, image_id: int, ann_id: int, catego
         raise ValueError(f"element {label.element}: an annotation needs visible pixels")
     if segmentation_format == "rle":
         segmentation: Any = label.rle
-    elif segmentation_format == "polygon":
-        segmentation = coco_polygons(label)
+    elif segmentation_format in ("polygon", "polygon_pycocotools"):
+        segmentation = (coco_polygons if segmentation_format == "polygon" else corner_polygons)(label)
         if segmentation is None:
             segmentation = label.rle
     else:
-        raise ValueError(f"segmentation_format must be 'rle' or 'polygon', got {segmentation_format!r}")
+        raise ValueError(f"segmentation_format must be 'rle', 'polygon' or 'polygon_pycocotools', "
+                         f"got {segmentation_format!r}")
     record: dict[str, Any] = {
         "id": int(ann_id), "image_id": int(image_id), "category_id": int(category_id),
         "segmentation": segmentation, "area": int(label.area_px),

@@ -13,6 +13,10 @@ An 8-connected part is one outline. Its holes are bridged into it the way ultral
 joins segments (``merge_multi_segment``): a cut from the outline's vertex nearest to the hole, once around
 the hole, and back along the cut, so that one polygon holds the part and fillPoly leaves the hole empty
 (the cut's own pixels aside). Parts are ordered top-most first, so the output is deterministic.
+
+pycocotools rasterises polygons by another rule (a pixel is inside when its centre is, in coordinates
+where the top-left pixel spans [0, 1] x [0, 1]), which draws these polygons half a pixel smaller and
+loses parts one pixel thin; :func:`corner_polygons` traces the outline around the pixels' corners for it.
 """
 
 from __future__ import annotations
@@ -65,18 +69,49 @@ def _top_left(points: npt.NDArray[np.int32]) -> tuple[int, int, int]:
     return y, int(points[points[:, 1] == y, 0].min()), len(points)
 
 
+_PAIRS_PER_CHUNK = 1 << 22
+"""Vertex pairs compared at a time when a hole looks for its nearest outline vertex (bounds the memory)."""
+
+
 def bridged(part: Part) -> npt.NDArray[np.int32]:
-    """(k, 2) int32: the part's outline with each hole joined in by a cut from the nearest vertex; at
-    least 3 vertices (a part of one or two vertices, a dot or a straight line, is repeated to 3)."""
-    polygon = part.outline
+    """(k, 2) int32: the part's outline with each hole joined in by a cut from the outline's vertex nearest
+    to it, out and back along the same line; at least 3 vertices (a part of one or two vertices, a dot or
+    a straight line, is repeated to 3). Each hole is bridged to the outline itself, so the cost is the
+    holes' vertices times the outline's, however many holes there are."""
+    outline = part.outline
+    at: dict[int, list[npt.NDArray[np.int32]]] = {}
     for hole in part.holes:
-        d2 = ((polygon[:, None, :].astype(np.int64) - hole[None, :, :]) ** 2).sum(axis=2)
-        i, j = np.unravel_index(int(np.argmin(d2)), d2.shape)
-        around = np.concatenate([hole[j:], hole[:j + 1]])
-        polygon = np.concatenate([polygon[:i + 1], around, polygon[i:]])
+        i, j = _nearest_pair(outline, hole)
+        at.setdefault(i, []).append(np.concatenate([hole[j:], hole[:j + 1]]))
+    if not at:
+        pieces = [outline]
+    else:
+        pieces, start = [], 0
+        for i in sorted(at):
+            pieces.append(outline[start:i + 1])
+            for around in at[i]:
+                pieces += [around, outline[i:i + 1]]
+            start = i + 1
+        pieces.append(outline[start:])
+    polygon = np.concatenate(pieces)
     if len(polygon) < 3:
         polygon = np.resize(polygon, (3, 2))
     return polygon
+
+
+def _nearest_pair(outline: npt.NDArray[np.int32], hole: npt.NDArray[np.int32]) -> tuple[int, int]:
+    """(i, j): outline[i] and hole[j] are the closest pair of vertices (the first such pair)."""
+    best, best_i, best_j = None, 0, 0
+    rows = max(1, _PAIRS_PER_CHUNK // max(len(hole), 1))
+    hole64 = hole.astype(np.int64)
+    for start in range(0, len(outline), rows):
+        chunk = outline[start:start + rows].astype(np.int64)
+        d2 = ((chunk[:, None, :] - hole64[None, :, :]) ** 2).sum(axis=2)
+        k = int(np.argmin(d2))
+        if best is None or d2.flat[k] < best:
+            best = int(d2.flat[k])
+            best_i, best_j = start + k // len(hole), k % len(hole)
+    return best_i, best_j
 
 
 def centre_polygons(label_or_mask: ElementLabel | RleDict | npt.NDArray[np.bool_]) -> list[npt.NDArray[np.float64]]:
@@ -94,6 +129,43 @@ def coco_polygons(label_or_mask: ElementLabel | RleDict | npt.NDArray[np.bool_])
     if any(part.holes for part in parts):
         return None
     return [[float(v) for v in (bridged(part) + CENTRE_OFFSET_PX).reshape(-1)] for part in parts]
+
+
+def corner_polygons(label_or_mask: ElementLabel | RleDict | npt.NDArray[np.bool_]) -> list[list[float]] | None:
+    """COCO polygons around the pixels' corners ([[x1, y1, ...], ...], COCO's continuous coordinates: the
+    top-left pixel spans [0, 1] x [0, 1]), the convention pycocotools rasterises back to the same pixels
+    (Detectron2, MMDetection, torchvision's references); None when a part has a hole (keep the RLE), []
+    for an empty mask. Traced at twice the resolution, an outline runs through the boundary half-pixels:
+    the left/top half of pixel i has index 2i, the right/bottom half 2i + 1, so (k + 1) // 2 is the corner
+    on the outside of the part."""
+    crop, x0, y0 = mask_box(label_or_mask)
+    if crop.size == 0:
+        return []
+    if any(part.holes for part in traced_parts(label_or_mask)):
+        return None
+    fine = np.repeat(np.repeat(crop, 2, axis=0), 2, axis=1)
+    contours, _ = cv2.findContours(fine, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    out = []
+    for contour in contours:
+        points = _drop_collinear(_drop_repeats((contour.reshape(-1, 2) + 1) // 2))
+        out.append([float(v) for v in (points + (x0, y0)).reshape(-1)])
+    out.sort(key=lambda poly: (poly[1], poly[0]))  # deterministic order: top-most part first
+    return out
+
+
+def _drop_repeats(points: npt.NDArray[np.int32]) -> npt.NDArray[np.int32]:
+    keep = np.any(points != np.roll(points, 1, axis=0), axis=1)
+    return points[keep] if keep.any() else points[:1]
+
+
+def _drop_collinear(points: npt.NDArray[np.int32]) -> npt.NDArray[np.int32]:
+    if len(points) < 3:
+        return points
+    before, after = np.roll(points, 1, axis=0), np.roll(points, -1, axis=0)
+    d1, d2 = points - before, after - points
+    cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+    dot = d1[:, 0] * d2[:, 0] + d1[:, 1] * d2[:, 1]
+    return points[(cross != 0) | (dot < 0)]
 
 
 def yolo_segment_lines(class_index: int, label_or_mask: ElementLabel | RleDict | npt.NDArray[np.bool_],

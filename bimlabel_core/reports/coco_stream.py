@@ -55,19 +55,23 @@ class _JsonReader:
         return char
 
     def value(self) -> Any:
-        """The next JSON value. One that reaches the end of the buffer is decoded again with more text
-        (a number cut by the chunk's end decodes, to a wrong value)."""
+        """The next JSON value. One that is not followed by a delimiter within the buffer is decoded again
+        with more text: a number cut by the chunk's end ("1." of "1.5") decodes, to a wrong value."""
         self.peek()
         while True:
             try:
                 value, end = self._decoder.raw_decode(self._buffer, self._pos)
-                if end < len(self._buffer) or self._eof:
+                if (end < len(self._buffer) and self._buffer[end] in _DELIMITERS) or self._eof:
                     self._pos = end
                     return value
             except json.JSONDecodeError as exc:
                 if self._eof:
                     raise ValueError(f"{self._where}: not JSON ({exc})") from None
             self._fill()
+
+
+_DELIMITERS = frozenset(" \t\r\n,:]}")
+"""What may follow a complete JSON value."""
 
 
 def iter_json_members(path: str | os.PathLike, streamed: tuple[str, ...] = STREAMED,

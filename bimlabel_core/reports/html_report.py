@@ -76,11 +76,49 @@ class GalleryPhoto:
         return f"{self.date}/{self.overlay[:-len('.jpg')]}"
 
 
+INPUTS_FILE = "report-page-inputs.json"
+"""In OUT/<site>/cache: the fingerprint of the files the page in place was made from."""
+
+
 def write_html_report(site_out: str | os.PathLike, per_observation: int = GALLERY_PER_OBSERVATION) -> Path:
-    """Write OUT/<site>/report/index.html (atomically) from what the output folder holds; returns its path."""
+    """Write OUT/<site>/report/index.html (atomically) from what the output folder holds; returns its path.
+    A page made from the same files (names, sizes, modification times) is kept: a rerun with nothing
+    changed does not stream the COCO files again."""
     site_out = Path(site_out)
     path = site_out / "report" / REPORT_FILE
-    return write_bytes_atomically(path, html_report(site_out, per_observation).encode("utf-8"))
+    inputs_file = site_out / "cache" / INPUTS_FILE
+    inputs = _inputs_fingerprint(site_out, per_observation)
+    try:
+        if path.is_file() and json.loads(inputs_file.read_text(encoding="utf-8")) == inputs:
+            return path
+    except (OSError, ValueError):
+        pass
+    inputs_file.unlink(missing_ok=True)
+    write_bytes_atomically(path, html_report(site_out, per_observation).encode("utf-8"))
+    write_bytes_atomically(inputs_file, json.dumps(inputs).encode("utf-8"))
+    return path
+
+
+def _inputs_fingerprint(site_out: Path, per_observation: int) -> list:
+    """What the page reads: the report and dataset files (name, size, modification time) and the overlays."""
+    files = [site_out / "report" / name for name in ("run.json", "validation.json", "validation.md", "run.md",
+                                                        "clashes.md")]
+    files += [site_out / "dataset" / name for name in ("summary.json", "summary.md")]
+    files += sorted((site_out / "dataset" / "annotations").glob("*.json"))
+    files += sorted((site_out / "report" / "visibility").glob("*"))
+    stamps = []
+    for file in files:
+        try:
+            stat = file.stat()
+            stamps.append([str(file.relative_to(site_out)), stat.st_size, stat.st_mtime_ns])
+        except OSError:
+            stamps.append([str(file.relative_to(site_out)), None, None])
+    photos = gallery_photos(site_out / "dataset", per_observation)
+    return [REPORT_LAYOUT, per_observation, stamps, [[p.date, p.overlay] for p in photos]]
+
+
+REPORT_LAYOUT = 1
+"""The page's drawing; a new one rewrites pages of unchanged inputs."""
 
 
 def html_report(site_out: Path, per_observation: int = GALLERY_PER_OBSERVATION) -> str:

@@ -212,9 +212,9 @@ def report_markdown(reports: Sequence[VisibilityReport], top: int = 20) -> str:
                   f"| {r.counts['explained']} | {r.counts['suspicious']} |" for r in checked]
     if unchecked:
         lines += [""] if checked else []
-        lines += [f"Observations with {NO_DETECTION_DATA} (no as_built.csv, no "
-                  "as_built = \"computed\"): their built elements are visible in at least one photo or in "
-                  "none; none is suspicious or explained.", "",
+        lines += [f"Observations with {NO_DETECTION_DATA} (no element has an as-built status: no as_built.csv "
+                  "row names one, and no as_built = \"computed\"): their built elements are visible in at least "
+                  "one photo or in none; none is suspicious or explained.", "",
                   "| observation | photos | built | detection | built, visible | built, not visible |",
                   "|---|---|---|---|---|---|"]
         lines += [f"| {r.observation} | {r.counts['photos']} | {r.counts['built']} | {NO_DETECTION_DATA} "

@@ -125,7 +125,7 @@ def test_cocoeval_of_the_dataset_against_itself_gives_ap_1(written, iou_type):
         assert evaluation.stats[0] == pytest.approx(1.0) and evaluation.stats[1] == pytest.approx(1.0)
 
 
-@pytest.mark.parametrize("segmentation_format", ["rle", "polygon"])
+@pytest.mark.parametrize("segmentation_format", ["rle", "polygon", "polygon_pycocotools"])
 def test_the_dataset_follows_detectron2_conventions(tmp_path, segmentation_format):
     paths = _write_dataset(tmp_path, segmentation_format=segmentation_format)
     category_lists = []
@@ -145,7 +145,11 @@ def test_the_dataset_follows_detectron2_conventions(tmp_path, segmentation_forma
                 filled = np.zeros((image["height"], image["width"]), np.uint8)
                 cv2.fillPoly(filled, [np.asarray(p).reshape(-1, 2).astype(np.int32) for p in parts], 1)
                 assert int(filled.sum()) == ann["area"]  # OpenCV fills them back to the visible pixels
-            elif segmentation_format == "polygon":  # a mask with a hole keeps its RLE
+            elif segmentation_format == "polygon_pycocotools" and isinstance(ann["segmentation"], list):
+                image = next(i for i in document["images"] if i["id"] == ann["image_id"])
+                rle = mask_utils.merge(mask_utils.frPyObjects(ann["segmentation"], image["height"], image["width"]))
+                assert int(mask_utils.area(rle)) == ann["area"]  # pycocotools fills them back
+            elif segmentation_format != "rle":  # a mask with a hole keeps its RLE
                 mask = mask_utils.decode(ann["segmentation"])
                 assert cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)[1][0, :, 3].max() >= 0
             else:
@@ -172,9 +176,13 @@ def test_fiftyone_imports_every_split(written):
     fo = pytest.importorskip("fiftyone", reason="fiftyone is optional; checked only where it is installed")
     for split, path in written.items():
         ds = fo.Dataset.from_dir(dataset_type=fo.types.COCODetectionDataset,
-                                 data_path=str(path.parents[1] / split), labels_path=str(path),
-                                 label_types=["detections", "segmentations"])
-        assert len(ds) == len(coco.read_coco(path)["images"])
+                                 data_path=str(path.parents[1] / "images" / split), labels_path=str(path),
+                                 label_types=["segmentations"], extra_attrs=True, label_field="gt")
+        document = coco.read_coco(path)
+        assert len(ds) == len(document["images"])
+        guids = sorted(d["ifc_guid"] for s in ds for d in (s["gt_segmentations"].detections if s["gt_segmentations"]
+                                                           else []))
+        assert guids == sorted(a["ifc_guid"] for a in document["annotations"])
         ds.delete()
 
 

@@ -120,13 +120,31 @@ def test_photos_ultralytics_would_find_the_wrong_labels_for_are_refused_naming_t
     photos.mkdir(parents=True)
     batch = _write_batch(tmp_path / "batches" / "b", photos, ["IMG_000.jpg", "IMG_000.png"])
     manifests = [{"date": "2015-06-26", "images_dir": str(photos), "batches": [str(batch)]}]
-    settings = DatasetSettings(categories=CATEGORIES, yolo=True, ratios=(1.0, 0.0, 0.0))
-    with pytest.raises(ValueError, match=r"photos 2015-06-26/IMG_000.jpg and 2015-06-26/IMG_000.png would share "
-                                         r"the YOLO label file labels/train/2015-06-26/IMG_000.txt"):
-        write_dataset("demo", manifests, settings, tmp_path / "out")
+    for ratios in ((1.0, 0.0, 0.0), (0.5, 0.5, 0.0), (0.0, 0.5, 0.5)):  # in one split or in two
+        settings = DatasetSettings(categories=CATEGORIES, yolo=True, ratios=ratios)
+        with pytest.raises(ValueError, match=r"photos 2015-06-26/IMG_000.jpg and 2015-06-26/IMG_000.png would "
+                                             r"share a YOLO label file"):
+            write_dataset("demo", manifests, settings, tmp_path / "out")
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == []  # nothing half-written
     nested = _write_batch(tmp_path / "batches" / "n", photos, ["images/IMG_001.jpg"])
     manifests = [{"date": "2015-06-26", "images_dir": str(photos), "batches": [str(nested)]}]
     with pytest.raises(ValueError, match=r"photo 2015-06-26/images/IMG_001.jpg lies in a folder named 'images'"):
         write_dataset("demo", manifests, settings, tmp_path / "out")
     write_dataset("demo", manifests, DatasetSettings(categories=CATEGORIES, ratios=(1.0, 0.0, 0.0)), tmp_path / "out")
+
+
+def test_data_yaml_names_where_the_folder_lies_after_it_moved_whatever_its_characters(tmp_path):
+    manifests = _manifests(tmp_path)
+    settings = DatasetSettings(categories=CATEGORIES, yolo=True)
+    first = tmp_path / "baustelle 🙂 \"süd\"" / "out"
+    write_dataset("demo", manifests, settings, first)
+    assert yaml.safe_load((first / "yolo" / "data.yaml").read_text(encoding="utf-8"))["path"] == str(first / "yolo")
+    moved = tmp_path / "moved: [x]" / "out"
+    moved.parent.mkdir()
+    first.rename(moved)
+    label_file = next((moved / "yolo" / "labels").rglob("*.txt"))
+    before = label_file.stat().st_mtime_ns
+    write_dataset("demo", manifests, settings, moved)
+    data = yaml.safe_load((moved / "yolo" / "data.yaml").read_text(encoding="utf-8"))
+    assert data["path"] == str(moved / "yolo") and label_file.stat().st_mtime_ns == before  # kept, re-pointed
+    assert data["names"] == dict(enumerate(CATEGORIES))

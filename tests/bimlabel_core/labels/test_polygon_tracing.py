@@ -119,3 +119,34 @@ def test_tracing_is_deterministic():
     masks = list(_random_masks(20, seed=9))
     first = [[p.tobytes() for p in centre_polygons(m)] for m in masks]
     assert first == [[p.tobytes() for p in centre_polygons(m)] for m in masks]
+
+
+def test_corner_polygons_are_what_pycocotools_fills_back_to_the_mask_thin_parts_included():
+    from bimlabel_core.labels.polygon_tracing import corner_polygons
+
+    checked = 0
+    for mask in _random_masks(150, seed=11):
+        parts = corner_polygons(mask)
+        if parts is None:  # a hole: the caller keeps the RLE
+            assert any(p.holes for p in traced_parts(mask))
+            continue
+        h, w = mask.shape
+        redrawn = mask_utils.decode(mask_utils.merge(mask_utils.frPyObjects(parts, h, w))).astype(bool)
+        np.testing.assert_array_equal(redrawn, mask)
+        checked += 1
+    assert checked > 30
+    line = np.zeros((5, 30), bool)
+    line[2, 3:25] = True  # one pixel thin: centre polygons vanish in pycocotools, corner ones do not
+    assert corner_polygons(line) == [[3.0, 2.0, 3.0, 3.0, 25.0, 3.0, 25.0, 2.0]]
+    assert corner_polygons(np.zeros((3, 3), bool)) == []
+
+
+def test_a_thousand_holes_bridged_into_one_polygon_fill_back_almost_exactly():
+    mask = np.ones((1000, 1000), bool)
+    for k in range(1000):
+        y, x = divmod(k, 32)
+        mask[20 + 30 * y:22 + 30 * y, 20 + 30 * x:22 + 30 * x] = False
+    (polygon,) = centre_polygons(mask)
+    filled = _filled([polygon], mask.shape, np.trunc)
+    assert (filled & mask).sum() / (filled | mask).sum() > 0.999  # cuts cross a few other holes
+    assert not (mask & ~filled).any()  # and never leave a pixel of the mask out

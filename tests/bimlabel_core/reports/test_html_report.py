@@ -244,6 +244,19 @@ def test_the_same_output_gives_the_same_bytes_wherever_it_lies(site_out, tmp_pat
     assert write_html_report(moved).read_bytes() == first
 
 
+def test_a_rerun_with_the_same_files_keeps_the_page_and_a_changed_file_rewrites_it(site_out):
+    path = write_html_report(site_out)
+    stamp = path.stat().st_mtime_ns
+    write_html_report(site_out)
+    assert path.stat().st_mtime_ns == stamp  # nothing streamed again
+    run = json.loads((site_out / "report" / "run.json").read_text())
+    run["site"] = "renamed"
+    (site_out / "report" / "run.json").write_text(json.dumps(run))
+    assert "bimlabel: site renamed" in write_html_report(site_out).read_text()
+    (site_out / "report" / "validation.json").unlink()
+    assert 'id="validation"' not in write_html_report(site_out).read_text()
+
+
 def test_the_validation_histograms_appear_only_with_a_validation_report(site_out):
     page = _parse(write_html_report(site_out))
     p_o = next(svg for svg in page.svgs if svg["id"] == "p_o-histogram")
@@ -286,6 +299,21 @@ def test_the_stream_reads_what_json_reads_whatever_the_chunk_size(site_out):
             else:
                 members[key] = value
         assert members == document
+
+
+def test_the_stream_reads_numbers_strings_and_nesting_cut_anywhere_by_the_chunks(tmp_path):
+    document = {"info": {"n": -12.5e-3, "s": "a \\\" ü 🙂 ,]}"}, "images": [1.5, 2e-3, 10, -0.25, "x", None, True,
+                [1, [2.0, {"k": 1e10}]], {"id": 7}], "licenses": [], "year": 2026}
+    path = tmp_path / "odd.json"
+    path.write_text(json.dumps(document, ensure_ascii=False), encoding="utf-8")
+    for chunk in range(1, 24):
+        members: dict = {}
+        for key, value in iter_json_members(path, chunk=chunk):
+            if key == "images":
+                members.setdefault(key, []).append(value)
+            else:
+                members[key] = value
+        assert members == {**document, "images": document["images"]}, chunk
 
 
 def test_the_stream_keeps_only_the_chosen_images_and_their_annotations_in_either_order(tmp_path):
