@@ -117,7 +117,7 @@ def _inputs_fingerprint(site_out: Path, per_observation: int) -> list:
     return [REPORT_LAYOUT, per_observation, stamps, [[p.date, p.overlay] for p in photos]]
 
 
-REPORT_LAYOUT = 1
+REPORT_LAYOUT = 2
 """The page's drawing; a new one rewrites pages of unchanged inputs."""
 
 
@@ -216,7 +216,7 @@ def _validation_section(validation: Mapping[str, Any] | None) -> list[str]:
            "<p>p_o = |auto ∩ manual| / |manual| per manual label; a missed manual label counts 0.</p>"]
     stats = [(key, _number(validation.get(key))) for key in
              ("count", "matched", "missed", "extra", "p_o_mean", "p_o_median", "p_o_p05", "p_o_min", "iou_mean",
-              "boundary_f_mean") if key in validation]
+              "precision_mean", "pixel_precision", "boundary_f_mean") if key in validation]
     out.append(_table(["statistic", "value"], stats))
     if rows:
         out.append('<div class="charts">')
@@ -224,12 +224,18 @@ def _validation_section(validation: Mapping[str, Any] | None) -> list[str]:
             values = [float(r.get(key, 0.0)) for r in rows]
             out.append(histogram_svg(f"{key}-histogram", f"{name} of {len(values)} manual labels", name,
                                      "manual labels", values))
+        precision = [r["intersection_px"] / r["auto_area_px"] for r in rows if r.get("auto_area_px")]
+        if precision:  # |auto ∩ manual| / |auto| of the matched labels (validation files before it: none)
+            out.append(histogram_svg("precision-histogram", f"precision of {len(precision)} matched labels",
+                                     "precision", "matched labels", precision))
         out.append("</div>")
     per_category = validation.get("per_category", {})
     if per_category:
-        out.append(_table(["category", "count", "matched", "p_o mean", "IoU mean", "boundary F mean"],
+        out.append(_table(["category", "count", "matched", "p_o mean", "IoU mean", "precision mean",
+                           "boundary F mean"],
                           [(name, c.get("count", 0), c.get("matched", 0), _number(c.get("p_o_mean")),
-                            _number(c.get("iou_mean")), _number(c.get("boundary_f_mean")))
+                            _number(c.get("iou_mean")), _number(c.get("precision_mean")),
+                            _number(c.get("boundary_f_mean")))
                            for name, c in sorted(per_category.items())]))
     return out
 

@@ -88,16 +88,19 @@ def format_summary(summary: Mapping[str, Any], auto_name: str = "auto", manual_n
         f"p_o        mean {_num(s['p_o_mean'])}  median {_num(s['p_o_median'])}  p05 {_num(s['p_o_p05'])}  "
         f"min {_num(s['p_o_min'])}  max {_num(s['p_o_max'])}  (matched only: {_num(s['p_o_mean_matched'])})",
         f"IoU        mean {_num(s['iou_mean'])}",
+        f"precision  mean {_num(s['precision_mean'])}  pixels {_num(s['pixel_precision'])}  "
+        "(|auto ∩ manual| / |auto|: p_o does not see an auto label too big)",
         f"boundary F mean {_num(s['boundary_f_mean'])}  (tolerance "
         + (f"{tolerance:g} px)" if tolerance is not None
            else f"{s['boundary_tolerance_fraction']:g} x image diagonal)"),
     ]
     if s["per_category"]:
         width = max(8, *(len(name) for name in s["per_category"]))
-        lines.append(f"{'category':<{width}}  count  matched  p_o_mean  iou_mean  boundary_f")
+        lines.append(f"{'category':<{width}}  count  matched  p_o_mean  iou_mean  precision  boundary_f")
         for name, c in s["per_category"].items():
             lines.append(f"{name:<{width}}  {c['count']:>5}  {c['matched']:>7}  {_num(c['p_o_mean']):>8}  "
-                         f"{_num(c['iou_mean']):>8}  {_num(c['boundary_f_mean']):>10}")
+                         f"{_num(c['iou_mean']):>8}  {_num(c['precision_mean']):>9}  "
+                         f"{_num(c['boundary_f_mean']):>10}")
     return "\n".join(lines)
 
 
@@ -273,10 +276,12 @@ def _markdown(summary: Mapping[str, Any], worst: list[LabelRow], thumbs: Mapping
              "p_o = |auto ∩ manual| / |manual| per manual label (Braun & Borrmann, eq. 8-9); a missed manual "
              "label counts with p_o = 0.", "", "| statistic | value |", "|---|---|"]
     lines += [f"| {key} | {_cell(value)} |" for key, value in sorted(summary.items()) if key != "per_category"]
-    lines += ["", "## Per category", "", "| category | count | matched | p_o mean | IoU mean | boundary F mean |",
-              "|---|---|---|---|---|---|"]
+    lines += ["", "## Per category", "",
+              "| category | count | matched | p_o mean | IoU mean | precision mean | boundary F mean |",
+              "|---|---|---|---|---|---|---|"]
     lines += [f"| {_cell(name)} | {c['count']} | {c['matched']} | {_cell(c['p_o_mean'])} | {_cell(c['iou_mean'])} "
-              f"| {_cell(c['boundary_f_mean'])} |" for name, c in summary["per_category"].items()]
+              f"| {_cell(c['precision_mean'])} | {_cell(c['boundary_f_mean'])} |"
+              for name, c in summary["per_category"].items()]
     lines += ["", "![p_o histogram](p_o_histogram.png)", "", f"## The {len(worst)} labels of lowest p_o", "",
               "| # | image | manual id | auto id | category | ifc_guid | area px | p_o | IoU | boundary F | outline |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]

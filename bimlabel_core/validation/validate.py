@@ -69,6 +69,16 @@ class LabelRow:
     """How the automatic label was found."""
     category_auto: str | None = None
     """The matched automatic label's category name (differs from ``category`` only for a GlobalId match)."""
+    auto_area_px: int = 0
+    """Pixels of the matched automatic label, |auto|; 0 when unmatched."""
+    intersection_px: int = 0
+    """|auto ∩ manual|, pixels."""
+
+    @property
+    def precision(self) -> float | None:
+        """|auto ∩ manual| / |auto|: how much of the automatic label is right (p_o does not see a label
+        that also covers what stands in front of the element); None when unmatched."""
+        return self.intersection_px / self.auto_area_px if self.auto_area_px else None
 
 
 @dataclass(frozen=True)
@@ -114,11 +124,13 @@ class ValidationResult:
         """
         rows = self.evaluated()
         matched = [r for r in rows if r.auto_id is not None]
+        auto_px = sum(r.auto_area_px for r in matched) + sum(e.area_px for e in self.extra)
         per_category = {}
         for name in sorted({r.category for r in rows}):
             group = [r for r in rows if r.category == name]
             per_category[name] = {"count": len(group), "matched": sum(r.auto_id is not None for r in group),
                                   "p_o_mean": _stat([r.p_o for r in group]), "iou_mean": _stat([r.iou for r in group]),
+                                  "precision_mean": _stat(_precisions(group)),
                                   "boundary_f_mean": _stat([r.boundary_f for r in group])}
         p_o = np.array([r.p_o for r in rows], np.float64)
         return {
@@ -126,6 +138,8 @@ class ValidationResult:
             "p_o_p05": _stat(p_o, lambda a: np.percentile(a, 5)), "p_o_min": _stat(p_o, np.min),
             "p_o_max": _stat(p_o, np.max), "p_o_mean_matched": _stat([r.p_o for r in matched]),
             "iou_mean": _stat([r.iou for r in rows]), "boundary_f_mean": _stat([r.boundary_f for r in rows]),
+            "precision_mean": _stat(_precisions(matched)),
+            "pixel_precision": sum(r.intersection_px for r in matched) / auto_px if auto_px else None,
             "matched": len(matched), "missed": len(rows) - len(matched), "extra": len(self.extra),
             "matched_by_ifc_guid": sum(r.matched_by == "ifc_guid" for r in matched),
             "category_mismatch": sum(r.category_auto not in (None, r.category) for r in matched),
@@ -351,14 +365,20 @@ def _share_within(points: npt.NDArray[np.intp], others: npt.NDArray[np.intp], to
     return float(np.mean(distance <= tolerance_px + 1e-6))
 
 
-def _measure(auto_rle: RleDict, manual_rle: RleDict, tolerance_px: float) -> tuple[int, float, float, float]:
-    """(|manual|, p_o, IoU, boundary F) of one pair."""
+def _precisions(rows: Sequence[LabelRow]) -> list[float]:
+    """The precision of every row that has one (matched to a non-empty automatic label)."""
+    return [p for r in rows if (p := r.precision) is not None]
+
+
+def _measure(auto_rle: RleDict, manual_rle: RleDict, tolerance_px: float
+             ) -> tuple[int, float, float, float, int, int]:
+    """(|manual|, p_o, IoU, boundary F, |auto|, |auto ∩ manual|) of one pair."""
     auto, manual, _, _ = pair_masks(auto_rle, manual_rle)
     area_m, area_a = int(np.count_nonzero(manual)), int(np.count_nonzero(auto))
     inter = int(np.count_nonzero(auto & manual))
     union = area_a + area_m - inter
     p_o = inter / area_m if area_m else 0.0
-    return area_m, p_o, (inter / union if union else 0.0), boundary_f(auto, manual, tolerance_px)
+    return area_m, p_o, (inter / union if union else 0.0), boundary_f(auto, manual, tolerance_px), area_a, inter
 
 
 def _evaluate_image(auto: _Image, manual: _Image, cats: tuple[Mapping, Mapping], sources: tuple[str, str],
@@ -387,9 +407,9 @@ def _evaluate_image(auto: _Image, manual: _Image, cats: tuple[Mapping, Mapping],
     for i, m in enumerate(m_labels):
         if i in partner:
             a = a_labels[partner[i][0]]
-            area, p_o, iou_i, bf = _measure(a.rle, m.rle, tolerance)
+            area, p_o, iou_i, bf, area_a, inter = _measure(a.rle, m.rle, tolerance)
             rows.append(LabelRow(manual.file_name, m.ann_id, a.ann_id, m.category, m.guid or a.guid, area,
-                                 p_o, iou_i, bf, partner[i][1], a.category))
+                                 p_o, iou_i, bf, partner[i][1], a.category, area_a, inter))
         else:
             area = int(mask_utils.area(m.rle))
             rows.append(LabelRow(manual.file_name, m.ann_id, None, m.category, m.guid, area, 0.0, 0.0, 0.0,

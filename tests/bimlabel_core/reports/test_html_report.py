@@ -92,7 +92,7 @@ def _visibility(report_dir: Path) -> None:
 
 def _validation(report_dir: Path) -> None:
     rows = tuple(LabelRow("2026-04-15/IMG_1.jpg", i, i if i < 5 else None, "wall", None, 400, p, iou, 0.5,
-                          "iou" if i < 5 else "none")
+                          "iou" if i < 5 else "none", None, 420 if i < 5 else 0, round(400 * p))
                  for i, (p, iou) in enumerate([(0.99, 0.95), (0.97, 0.9), (0.8, 0.7), (0.95, 0.93), (0.5, 0.45),
                                                (0.0, 0.0)]))
     result = ValidationResult(rows, (), (("2026-04-15/IMG_1.jpg", "2026-04-15/IMG_1.jpg"),), (), (), 0.1, None)
@@ -215,7 +215,8 @@ def test_the_gallery_shows_at_most_the_asked_number_of_overlays_per_observation(
 def test_every_chart_has_a_title_and_axis_labels_and_the_bar_charts_a_legend(site_out):
     page = _parse(write_html_report(site_out))
     ids = [svg["id"] for svg in page.svgs]
-    assert ids == ["labels-chart", "p_o-histogram", "iou-histogram", "visibility-2026-04-15", "visibility-2026-06-15"]
+    assert ids == ["labels-chart", "p_o-histogram", "iou-histogram", "precision-histogram", "visibility-2026-04-15",
+                   "visibility-2026-06-15"]
     for svg in page.svgs:
         assert svg["title"].strip(), svg["id"]
         assert svg["classes"]["axis-label x-label"].strip() and svg["classes"]["axis-label y-label"].strip()
@@ -223,7 +224,7 @@ def test_every_chart_has_a_title_and_axis_labels_and_the_bar_charts_a_legend(sit
     labels = page.svgs[0]
     assert (labels["classes"]["axis-label x-label"], labels["classes"]["axis-label y-label"]) == ("category", "labels")
     assert all(split in labels["text"] for split in ("train", "val", "test"))  # the legend
-    visibility = page.svgs[3]
+    visibility = page.svgs[4]
     assert (visibility["classes"]["axis-label x-label"], visibility["classes"]["axis-label y-label"]) == (
         "observation", "built elements")
     assert all(v in visibility["text"] for v in ("detected", "explained", "suspicious"))
@@ -339,7 +340,7 @@ def test_the_page_renders_in_a_browser_with_every_image_loaded(site_out):
     seen = read_with("browser", path, chromium())
     assert seen["title"] == "bimlabel report: demo" and seen["errors"] == [] and seen["failed"] == []
     assert seen["images"] and all(width > 0 for _, width in seen["images"]), seen["images"]
-    assert seen["charts"] == 5 and seen["height_px"] > 1000
+    assert seen["charts"] == 6 and seen["height_px"] > 1000
 
 
 def test_a_visibility_table_from_before_the_detection_data_column_counts_as_checked(site_out):

@@ -131,7 +131,22 @@ def test_labels_without_guid_match_by_category_name_and_best_iou_and_unmatched_c
     s = result.summary()
     assert (s["count"], s["matched"], s["missed"], s["extra"]) == (2, 1, 1, 3)
     assert s["per_category"]["column"] == {"count": 1, "matched": 0, "p_o_mean": 0.0, "iou_mean": 0.0,
-                                           "boundary_f_mean": 0.0}
+                                           "precision_mean": None, "boundary_f_mean": 0.0}
+
+
+def test_precision_sees_an_auto_label_that_also_covers_what_stands_in_front_where_p_o_does_not():
+    manual = _doc({"a.jpg": [(_rect(10, 50, 10, 50), "wall", "G1"), (_rect(60, 70, 60, 70), "wall", "G2")]})
+    auto = _doc({"a.jpg": [(_rect(10, 50, 10, 90), "wall", "G1"),  # the wall and the crane in front of it
+                           (_rect(60, 70, 60, 70), "wall", "G2"),
+                           (_rect(80, 90, 0, 10), "wall", "G3")]})  # no manual label: all of it wrong
+    result = validate_labels(auto, manual)
+    crane, exact = result.rows
+    assert (crane.p_o, crane.iou, crane.precision) == (1.0, 0.5, 0.5)
+    assert (exact.precision, exact.auto_area_px, exact.intersection_px) == (1.0, 100, 100)
+    s = result.summary()
+    assert s["precision_mean"] == 0.75 and s["p_o_mean"] == 1.0
+    assert s["pixel_precision"] == (1600 + 100) / (3200 + 100 + 100)  # the extra label's pixels count too
+    assert s["per_category"]["wall"]["precision_mean"] == 0.75
 
 
 def test_an_iou_below_iou_match_min_is_no_match():
