@@ -20,6 +20,7 @@ BENCHES = {
     "dask": "bench.dask_runner:bench_dask_runner",
     "camera_per_photo": "bench.camera_per_photo:bench_camera_per_photo",
     "accuracy": "bench.accuracy:bench_accuracy",
+    "realistic_site": "bench.realistic_site:bench_realistic_site",
     "pipeline": "bench.pipeline:bench_pipeline",
 }
 """name -> module:function, run in this order (the longest last)."""

@@ -69,6 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = commands.add_parser("demo", help="make the sample site, run SfM, label, validate")
     demo.add_argument("--out", type=Path, default=Path("out"), help="output root (default: ./out)")
+    demo.add_argument("--realistic", action="store_true",
+                      help="photograph the site as built instead: elements a few cm off, a wall at part height, "
+                           "missing elements, a crane, vehicles, workers, a fence and trees the model does not "
+                           "hold, a real camera's blur, exposure and noise (OUT/demo_realistic)")
     return parser
 
 
@@ -181,7 +185,7 @@ def _demo(args: argparse.Namespace) -> int:
     args.run_log.divert_run_errors()
     from flows.demo import run_demo
 
-    report, summary = run_demo(args.out)
+    report, summary = run_demo(args.out, realistic=args.realistic)
     code = _print_report(report, args.out / report["site"])
     print(f"validation against the true poses: {summary['count']} labels, p_o mean {summary['p_o_mean']:.4f} "
           f"(min {summary['p_o_min']:.4f}), IoU mean {summary['iou_mean']:.4f}, precision mean "

@@ -6,21 +6,23 @@ import sys
 from pathlib import Path
 
 
-def run_demo(out: Path, quiet: bool = False) -> tuple[dict, dict]:
+def run_demo(out: Path, quiet: bool = False, realistic: bool = False) -> tuple[dict, dict]:
     """Returns (the labelling report of the SfM site, the validation summary); writes
     OUT/demo/report/validation.json (and report/index.html with it). The generated site is reused when
-    OUT/demo-site is complete."""
+    OUT/demo-site is complete. realistic: the site as built (synth.site_world) in OUT/demo-realistic-site,
+    labelled into OUT/demo_realistic and validated against the labels of the world itself."""
     from bimlabel_core.dataset.writer import read_dataset
     from bimlabel_core.reports.html_report import write_html_report
-    from bimlabel_core.synth.demo_site import make_demo_site
+    from bimlabel_core.synth.demo_site import DemoSettings, make_demo_site
     from bimlabel_core.validation.report import write_validation_report
     from bimlabel_core.validation.validate import validate_labels
     from flows.label_site import label_site
 
     out = out.absolute()
-    site_dir = out / "demo-site"
+    settings = DemoSettings(realistic=realistic)
+    site_dir = out / ("demo-realistic-site" if realistic else "demo-site")
     if not (site_dir / "site.toml").is_file() or not (site_dir / "truth.toml").is_file():
-        make_demo_site(site_dir)
+        make_demo_site(site_dir, settings)
     truth = label_site(str(site_dir / "truth.toml"), out=str(out))
     report = label_site(str(site_dir / "site.toml"), out=str(out))
     auto = read_dataset(out / report["site"] / "dataset")

@@ -1,10 +1,13 @@
 """The demo site: a concrete frame with a 4D schedule, two observation dates, photos of what stands
-on each date, real SfM on them, and a truth site with the true poses to validate against."""
+on each date, real SfM on them, and a truth site with the true poses to validate against. The realistic
+variant (DemoSettings.realistic) photographs the world as built instead (site_world: deviations and
+unmodelled occluders, a real camera's effects); its truth site labels that world."""
 
 from __future__ import annotations
 
 import csv
 import datetime as dt
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,7 +17,8 @@ from bimlabel_core.bim.ifc_model import read_models
 from bimlabel_core.cameras.camera_models import Camera
 from bimlabel_core.fourd.schedule import element_states, read_schedule_csv
 from bimlabel_core.synth.ifc_builder import ModelBuilder, frame_building
-from bimlabel_core.synth.photos import PhotoRenderer
+from bimlabel_core.synth.photos import PhotoEffects, PhotoRenderer
+from bimlabel_core.synth.site_world import WorldSettings, design_guids, occluder_colours, world_building
 from bimlabel_core.synth.trajectory import camera_centre, orbit
 
 
@@ -33,6 +37,16 @@ class DemoSettings:
     gcp_noise_m: float = 0.02
     """GPS-like noise on the camera centres used as control points, metres (1 sigma)."""
     seed: int = 0
+    realistic: bool = False
+    """Photos of the world as built (site_world: deviations, unmodelled occluders) through a real camera's
+    effects, labelled from the design; the truth site labels the world itself."""
+    world: WorldSettings = WorldSettings()
+    effects: PhotoEffects = PhotoEffects()
+
+    @property
+    def site_names(self) -> tuple[str, str]:
+        """The names of the site and of its truth site (their output folders)."""
+        return ("demo_realistic", "demo_realistic_truth") if self.realistic else ("demo", "demo_truth")
 
 
 def _phase(name: str) -> tuple[str, str]:
@@ -57,6 +71,13 @@ def make_demo_site(folder: str | Path, settings: DemoSettings = DemoSettings(), 
     frame_building(builder)
     model_path = builder.write(folder / "model" / "frame.ifc")
     model = read_models([model_path])
+    world_path, world, colours = model_path, model, None
+    if settings.realistic:  # the world the photos show, outside model/: the site does not read it
+        built = world_building(design_guids(builder), settings.world)
+        world_path = built.write(folder / "world" / "world.ifc")
+        (folder / "world" / "deviations.json").write_text(json.dumps(built.deviations, indent=1, sort_keys=True) + "\n")
+        world = read_models([world_path])
+        colours = occluder_colours(world.column("name"))
     with open(folder / "schedule.csv", "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(["GlobalId", "planned_start", "planned_finish", "name"])
@@ -70,13 +91,15 @@ def make_demo_site(folder: str | Path, settings: DemoSettings = DemoSettings(), 
                   target_height_m=2.5)
     rng = np.random.default_rng(settings.seed)
     observations, truth_observations = [], []
-    for date in settings.dates:
-        states = element_states(model.column("global_id"), model.column("category"), dt.date.fromisoformat(date),
+    for d, date in enumerate(settings.dates):
+        states = element_states(world.column("global_id"), world.column("category"), dt.date.fromisoformat(date),
                                 schedule)
-        photos = PhotoRenderer(_subset(model, states.exists))
+        photos = PhotoRenderer(_subset(world, states.exists), element_bgr=colours)
         names = [f"{date}_{k:03d}.jpg" for k in range(len(poses))]
-        for name, pose in zip(names, poses, strict=True):
-            photos.write(camera, pose, folder / "photos" / date / name)
+        for k, (name, pose) in enumerate(zip(names, poses, strict=True)):
+            photos.write(camera, pose, folder / "photos" / date / name,
+                         effects=settings.effects if settings.realistic else None,
+                         seed=settings.seed * 1_000_003 + d * 1000 + k)
         truth = write_reconstruction(folder / "truth" / date, camera, names, poses)
         truth_observations.append(_observation(date, truth, "\"identity\"", folder))
         if run_sfm:
@@ -86,9 +109,10 @@ def make_demo_site(folder: str | Path, settings: DemoSettings = DemoSettings(), 
             gcp = _write_gcp(pycolmap, sparse, dict(zip(names, poses, strict=True)), folder / "sfm" / f"{date}_gcp.csv",
                              settings.gcp_noise_m, rng)
             observations.append(_observation(date, sparse, f'{{gcp = "{gcp.relative_to(folder)}"}}', folder))
-    site = _write_site(folder / "site.toml", "demo", observations or truth_observations)
-    truth_site = _write_site(folder / "truth.toml", "demo_truth", truth_observations)
-    return {"site": site, "truth": truth_site, "model": model_path}
+    name, truth_name = settings.site_names
+    site = _write_site(folder / "site.toml", name, observations or truth_observations, model_path.relative_to(folder))
+    truth_site = _write_site(folder / "truth.toml", truth_name, truth_observations, world_path.relative_to(folder))
+    return {"site": site, "truth": truth_site, "model": model_path, "world": world_path}
 
 
 def _subset(model, keep: np.ndarray):
@@ -138,10 +162,10 @@ def _observation(date: str, reconstruction: Path, registration: str, folder: Pat
             f"reconstruction = \"{reconstruction.relative_to(folder)}\"\nregistration = {registration}\n")
 
 
-def _write_site(path: Path, name: str, observations: list[str]) -> Path:
+def _write_site(path: Path, name: str, observations: list[str], ifc: Path) -> Path:
     """The demo's site file: the template users copy (config/site_template.toml), filled in."""
     from bimlabel_core.config.site_template import fill_site_template
 
-    path.write_text(fill_site_template(name=name, ifc=["model/frame.ifc"], schedule="schedule.csv", min_visible_px=100,
+    path.write_text(fill_site_template(name=name, ifc=[ifc.as_posix()], schedule="schedule.csv", min_visible_px=100,
                                        observations="\n".join(observations), comments=False))
     return path

@@ -41,10 +41,24 @@ class PhotoSettings:
     seed: int = 7
 
 
+@dataclass(frozen=True)
+class PhotoEffects:
+    """What a real camera adds, drawn per photo: exposure, blur, sensor noise, JPEG quality."""
+
+    exposure: tuple[float, float] = (0.75, 1.25)
+    """Range of the gain on every pixel."""
+    blur_sigma_px: tuple[float, float] = (0.3, 1.0)
+    """Range of the Gaussian blur's sigma (focus, shake)."""
+    noise_sigma: float = 3.0
+    """Sensor noise, grey levels (1 sigma)."""
+    jpeg_quality: tuple[int, int] = (75, 92)
+
+
 class PhotoRenderer:
     """Renders photos of one model; each face is its own id so its normal is known per pixel."""
 
-    def __init__(self, model, settings: PhotoSettings = PhotoSettings()):
+    def __init__(self, model, settings: PhotoSettings = PhotoSettings(), element_bgr: np.ndarray | None = None):
+        """element_bgr: (elements, 3) BGR base colours overriding the category's (NaN rows keep it)."""
         self.settings = settings
         (x0, y0, z0), (x1, y1, _) = model.bbox_m()
         gz = z0 if settings.ground_z_m is None else settings.ground_z_m
@@ -59,7 +73,10 @@ class PhotoRenderer:
         normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         self.normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
         categories = model.column("category")
-        palette = np.array([CATEGORY_BGR.get(c, CATEGORY_BGR[""]) for c in categories] + [GROUND_BGR], float)
+        base = np.array([CATEGORY_BGR.get(c, CATEGORY_BGR[""]) for c in categories], float).reshape(-1, 3)
+        if element_bgr is not None:
+            base = np.where(np.isnan(element_bgr), base, element_bgr)
+        palette = np.concatenate([base, np.array([GROUND_BGR], float)])
         self.face_colour = palette[element] / 255.0
         priority = np.append(np.arange(model.num_elements), model.num_elements).astype(np.int32)
         self.scene = Scene(vertices, faces, np.arange(len(faces), dtype=np.int32), priority[element])
@@ -95,11 +112,20 @@ class PhotoRenderer:
         image[hit] = colour
         return np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
-    def write(self, camera: Camera, cam_from_world, path: str | Path) -> Path:
+    def write(self, camera: Camera, cam_from_world, path: str | Path, effects: PhotoEffects | None = None,
+              seed: int = 0) -> Path:
+        """The photo as a JPEG; with effects, drawn from `seed`, as a real camera would take it."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        ok, data = cv2.imencode(".jpg", self.render(camera, cam_from_world),
-                                [cv2.IMWRITE_JPEG_QUALITY, self.settings.jpeg_quality])
+        image, quality = self.render(camera, cam_from_world), self.settings.jpeg_quality
+        if effects is not None:
+            rng = np.random.default_rng(seed)
+            sigma = rng.uniform(*effects.blur_sigma_px)
+            blurred = cv2.GaussianBlur(image.astype(np.float32), (0, 0), sigma) * rng.uniform(*effects.exposure)
+            noisy = blurred + rng.normal(0.0, effects.noise_sigma, image.shape)
+            image = np.clip(noisy + 0.5, 0, 255).astype(np.uint8)
+            quality = int(rng.integers(effects.jpeg_quality[0], effects.jpeg_quality[1] + 1))
+        ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
         if not ok:
             raise ValueError(f"{path}: JPEG encoding failed")
         return write_bytes_atomically(path, data.tobytes())

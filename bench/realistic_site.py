@@ -1,0 +1,84 @@
+"""Label quality on the realistic synthetic site (#23): photos of the world as built (deviations,
+unmodelled occluders, a real camera's effects), real pycolmap SfM, labels from the design, validated
+against the labels of the world itself. The figures of the labels from the true poses stand beside
+those from the SfM poses, so that pose error and what the design does not hold are told apart."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from bench.common import write_result
+
+WORK = Path(__file__).resolve().parent / ".work" / "realistic_site"
+KEYS = ("count", "matched", "missed", "extra", "p_o_mean", "p_o_p05", "iou_mean", "precision_mean",
+        "pixel_precision", "boundary_f_mean")
+
+
+def _bimlabel(*args) -> None:
+    result = subprocess.run([sys.executable, "-m", "flows.cli", *map(str, args)], capture_output=True, text=True)
+    if result.returncode != 0:
+        raise RuntimeError(f"bimlabel {' '.join(map(str, args))}: {result.stderr.strip()[-2000:]}")
+
+
+def _coco(out: Path, name: str, path: Path) -> Path:
+    documents = [json.loads((out / name / "dataset" / "annotations" / f"instances_{s}.json").read_text())
+                 for s in ("train", "val", "test")]
+    merged = {k: [r for d in documents for r in d[k]] for k in ("images", "annotations")}
+    merged["categories"] = documents[0]["categories"]
+    path.write_text(json.dumps(merged))
+    return path
+
+
+def _validate(out: Path, auto: str, truth: str) -> dict:
+    from bimlabel_core.validation.validate import validate_labels
+
+    auto_doc = json.loads(_coco(out, auto, WORK / f"{auto}.json").read_text())
+    truth_doc = json.loads(_coco(out, truth, WORK / f"{truth}.json").read_text())
+    summary = validate_labels(auto_doc, truth_doc).summary()
+    return {k: summary[k] for k in KEYS}
+
+
+def bench_realistic_site(quick: bool = False) -> Path:
+    import dataclasses
+
+    from bimlabel_core.synth.demo_site import DemoSettings, make_demo_site
+
+    if WORK.exists():
+        shutil.rmtree(WORK)
+    WORK.mkdir(parents=True)
+    settings = DemoSettings(realistic=True)
+    if quick:
+        settings = dataclasses.replace(settings, photos_per_ring=8, width=800, height=600,
+                                       camera_params=(625.0, 625.0, 400.0, 300.0, -0.08, 0.015, 0.0005, -0.0003))
+    start = time.perf_counter()
+    files = make_demo_site(WORK / "site", settings, run_sfm=True)
+    made_s = time.perf_counter() - start
+    naive = files["truth"].with_name("naive.toml")  # the design with the true poses
+    naive.write_text(files["truth"].read_text().replace('"world/world.ifc"', '"model/frame.ifc"')
+                     .replace('name = "demo_realistic_truth"', 'name = "demo_realistic_true_poses"'))
+    out = WORK / "out"
+    timings = {}
+    for site in (files["truth"], naive, files["site"]):
+        start = time.perf_counter()
+        _bimlabel("label", site, "--out", out, "--quiet")
+        timings[site.stem] = round(time.perf_counter() - start, 1)
+    truth = "demo_realistic_truth"
+    deviations = json.loads((WORK / "site" / "world" / "deviations.json").read_text())
+    figures = {
+        "photos": 2 * len(settings.ring_heights_m) * settings.photos_per_ring,
+        "image_px": f"{settings.width} x {settings.height}",
+        "deviations": {"moved": sum(v.startswith("moved") for v in deviations.values()),
+                       "turned": sum(v.startswith("turned") for v in deviations.values()),
+                       "part_height": sum(v.startswith("built to") for v in deviations.values()),
+                       "missing": sum(v == "missing" for v in deviations.values())},
+        "naive_true_poses": _validate(out, "demo_realistic_true_poses", truth),
+        "naive_sfm_poses": _validate(out, "demo_realistic", truth),
+        "seconds": {"site_and_sfm": round(made_s, 1), **{f"label_{k}": v for k, v in timings.items()}},
+        "note": "naive: no occlusion handling, no pose refinement (#23 goals: precision >= 0.97, IoU >= 0.95)",
+    }
+    return write_result("realistic_site", figures)

@@ -1,0 +1,57 @@
+"""The realistic synthetic site (#23) through the command line: photos of the world as built, with
+occluders and deviations the design does not hold, labelled from the design and validated against
+the labels of the world itself."""
+
+import dataclasses
+import json
+
+import pytest
+
+from bimlabel_core.bim.ifc_model import read_models
+from bimlabel_core.synth.demo_site import make_demo_site
+from tests.flows.test_label_site import SMALL, bimlabel
+
+
+@pytest.fixture(scope="module")
+def realistic(tmp_path_factory):
+    """The site and its truth labelled with the true poses; (site files, OUT, validate --json)."""
+    root = tmp_path_factory.mktemp("realistic")
+    files = make_demo_site(root / "site", dataclasses.replace(SMALL, realistic=True), run_sfm=False)
+    out = root / "out"
+    for site in (files["site"], files["truth"]):
+        result = bimlabel("label", site, "--out", out, "--quiet")
+        assert result.returncode == 0, result.stderr
+    merged = {}
+    for name in ("demo_realistic", "demo_realistic_truth"):
+        documents = [json.loads((out / name / "dataset" / "annotations" / f"instances_{s}.json").read_text())
+                     for s in ("train", "val", "test")]
+        merged[name] = {k: [r for d in documents for r in d[k]] for k in ("images", "annotations")}
+        merged[name]["categories"] = documents[0]["categories"]
+        (root / f"{name}.json").write_text(json.dumps(merged[name]))
+    result = bimlabel("validate", root / "demo_realistic.json", root / "demo_realistic_truth.json", "--json")
+    assert result.returncode == 0, result.stderr
+    return files, out, json.loads(result.stdout)
+
+
+def test_the_world_holds_the_design_as_built_and_what_the_design_does_not(realistic):
+    files, _, _ = realistic
+    design, world = read_models([files["model"]]), read_models([files["world"]])
+    design_ids, world_ids = set(design.column("global_id")), set(world.column("global_id"))
+    deviations = json.loads((files["world"].parent / "deviations.json").read_text())
+    missing = {n for n, what in deviations.items() if what == "missing"}
+    by_name = dict(zip(design.column("name"), design.column("global_id"), strict=True))
+    assert missing and {by_name[n] for n in missing} == design_ids - world_ids  # the rest keep their GlobalIds
+    occluders = [n for n, g in zip(world.column("name"), world.column("global_id"), strict=True) if g not in design_ids]
+    assert {"Crane mast", "Truck", "Worker 0", "Fence post 0", "Tree crown 0"} <= set(occluders)
+    assert all(c == "" for n, c in zip(world.column("name"), world.column("category"), strict=True)
+               if n in occluders)  # no rule maps them: they occlude, they are never labelled
+    assert sum(what.startswith("moved") for what in deviations.values()) >= 3
+
+
+def test_naive_labels_of_the_realistic_site_cover_occluders_which_precision_sees_and_p_o_does_not(realistic):
+    _, _, summary = realistic
+    assert summary["matched_by_ifc_guid"] == summary["matched"] > 100
+    assert summary["p_o_mean"] > 0.9  # the paper's measure hardly moves ...
+    assert summary["precision_mean"] < 0.95 and summary["pixel_precision"] < 0.9  # ... precision does
+    assert summary["precision_mean"] < summary["p_o_mean"] - 0.03 and summary["iou_mean"] < 0.95
+    assert summary["extra"] > 0  # labels of the missing elements and of elements hidden behind occluders
