@@ -16,7 +16,7 @@ from bench.common import write_result
 
 WORK = Path(__file__).resolve().parent / ".work" / "realistic_site"
 KEYS = ("count", "matched", "missed", "extra", "p_o_mean", "p_o_p05", "iou_mean", "precision_mean",
-        "pixel_precision", "boundary_f_mean")
+        "pixel_precision", "boundary_f_mean", "images_matched", "images_only_in_manual")
 
 
 def _bimlabel(*args) -> None:
@@ -59,8 +59,13 @@ def bench_realistic_site(quick: bool = False) -> Path:
     files = make_demo_site(WORK / "site", settings, run_sfm=True)
     made_s = time.perf_counter() - start
     naive = files["truth"].with_name("naive.toml")  # the design with the true poses
-    naive.write_text(files["truth"].read_text().replace('"world/world.ifc"', '"model/frame.ifc"')
-                     .replace('name = "demo_realistic_truth"', 'name = "demo_realistic_true_poses"'))
+    text = files["truth"].read_text()
+    for old, new in (('"world/world.ifc"', '"model/frame.ifc"'),
+                     ('name = "demo_realistic_truth"', 'name = "demo_realistic_true_poses"')):
+        if text.count(old) != 1:
+            raise RuntimeError(f"{files['truth']}: {old} is not there once; the naive site would not be the design's")
+        text = text.replace(old, new)
+    naive.write_text(text)
     out = WORK / "out"
     timings = {}
     for site in (files["truth"], naive, files["site"]):
@@ -70,12 +75,11 @@ def bench_realistic_site(quick: bool = False) -> Path:
     truth = "demo_realistic_truth"
     deviations = json.loads((WORK / "site" / "world" / "deviations.json").read_text())
     figures = {
-        "photos": 2 * len(settings.ring_heights_m) * settings.photos_per_ring,
+        "photos": len(settings.dates) * len(settings.ring_heights_m) * settings.photos_per_ring,
         "image_px": f"{settings.width} x {settings.height}",
-        "deviations": {"moved": sum(v.startswith("moved") for v in deviations.values()),
-                       "turned": sum(v.startswith("turned") for v in deviations.values()),
-                       "part_height": sum(v.startswith("built to") for v in deviations.values()),
-                       "missing": sum(v == "missing" for v in deviations.values())},
+        "deviations": {kind: sum(any(d.startswith(prefix) for d in v) for v in deviations.values())
+                       for kind, prefix in (("moved", "moved"), ("turned", "turned"), ("part_height", "built to"),
+                                            ("missing", "missing"))},
         "naive_true_poses": _validate(out, "demo_realistic_true_poses", truth),
         "naive_sfm_poses": _validate(out, "demo_realistic", truth),
         "seconds": {"site_and_sfm": round(made_s, 1), **{f"label_{k}": v for k, v in timings.items()}},

@@ -189,7 +189,7 @@ def _demo(args: argparse.Namespace) -> int:
     code = _print_report(report, args.out / report["site"])
     print(f"validation against the true poses: {summary['count']} labels, p_o mean {summary['p_o_mean']:.4f} "
           f"(min {summary['p_o_min']:.4f}), IoU mean {summary['iou_mean']:.4f}, precision mean "
-          f"{summary['precision_mean']:.4f}")
+          + ("-" if summary["precision_mean"] is None else f"{summary['precision_mean']:.4f}"))
     print(f"written: {args.out / report['site'] / 'report' / 'validation.json'}")
     return code
 

@@ -224,7 +224,7 @@ def _validation_section(validation: Mapping[str, Any] | None) -> list[str]:
             values = [float(r.get(key, 0.0)) for r in rows]
             out.append(histogram_svg(f"{key}-histogram", f"{name} of {len(values)} manual labels", name,
                                      "manual labels", values))
-        precision = [r["intersection_px"] / r["auto_area_px"] for r in rows if r.get("auto_area_px")]
+        precision = [r.get("intersection_px", 0) / r["auto_area_px"] for r in rows if r.get("auto_area_px")]
         if precision:  # |auto ∩ manual| / |auto| of the matched labels (validation files before it: none)
             out.append(histogram_svg("precision-histogram", f"precision of {len(precision)} matched labels",
                                      "precision", "matched labels", precision))

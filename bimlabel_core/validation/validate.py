@@ -120,11 +120,14 @@ class ValidationResult:
         """Statistics over ``evaluated()``; the ``validate --json`` object. Means are None when count is 0.
 
         Unmatched manual labels count with p_o = IoU = boundary F = 0; ``p_o_mean_matched`` leaves them out.
+        ``precision_mean`` is over the matched labels; ``pixel_precision`` (|auto ∩ manual| / |auto| over every
+        automatic pixel of the matched images) also counts the automatic labels no manual label took.
         ``matched + missed == count``; ``extra`` counts automatic labels of matched images only.
         """
         rows = self.evaluated()
         matched = [r for r in rows if r.auto_id is not None]
-        auto_px = sum(r.auto_area_px for r in matched) + sum(e.area_px for e in self.extra)
+        paired = [r for r in self.rows if r.auto_id is not None]  # an excluded manual label's partner too
+        auto_px = sum(r.auto_area_px for r in paired) + sum(e.area_px for e in self.extra)
         per_category = {}
         for name in sorted({r.category for r in rows}):
             group = [r for r in rows if r.category == name]
@@ -139,7 +142,7 @@ class ValidationResult:
             "p_o_max": _stat(p_o, np.max), "p_o_mean_matched": _stat([r.p_o for r in matched]),
             "iou_mean": _stat([r.iou for r in rows]), "boundary_f_mean": _stat([r.boundary_f for r in rows]),
             "precision_mean": _stat(_precisions(matched)),
-            "pixel_precision": sum(r.intersection_px for r in matched) / auto_px if auto_px else None,
+            "pixel_precision": sum(r.intersection_px for r in paired) / auto_px if auto_px else None,
             "matched": len(matched), "missed": len(rows) - len(matched), "extra": len(self.extra),
             "matched_by_ifc_guid": sum(r.matched_by == "ifc_guid" for r in matched),
             "category_mismatch": sum(r.category_auto not in (None, r.category) for r in matched),

@@ -38,14 +38,14 @@ def test_the_world_holds_the_design_as_built_and_what_the_design_does_not(realis
     design, world = read_models([files["model"]]), read_models([files["world"]])
     design_ids, world_ids = set(design.column("global_id")), set(world.column("global_id"))
     deviations = json.loads((files["world"].parent / "deviations.json").read_text())
-    missing = {n for n, what in deviations.items() if what == "missing"}
+    missing = {n for n, what in deviations.items() if "missing" in what}
     by_name = dict(zip(design.column("name"), design.column("global_id"), strict=True))
     assert missing and {by_name[n] for n in missing} == design_ids - world_ids  # the rest keep their GlobalIds
     occluders = [n for n, g in zip(world.column("name"), world.column("global_id"), strict=True) if g not in design_ids]
     assert {"Crane mast", "Truck", "Worker 0", "Fence post 0", "Tree crown 0"} <= set(occluders)
     assert all(c == "" for n, c in zip(world.column("name"), world.column("category"), strict=True)
                if n in occluders)  # no rule maps them: they occlude, they are never labelled
-    assert sum(what.startswith("moved") for what in deviations.values()) >= 3
+    assert sum(what[0].startswith("moved") for what in deviations.values()) >= 3
 
 
 def test_naive_labels_of_the_realistic_site_cover_occluders_which_precision_sees_and_p_o_does_not(realistic):
