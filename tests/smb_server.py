@@ -27,6 +27,8 @@ from typing import NoReturn
 
 import pytest
 
+from tests.apt_packages import apt_install
+
 HOST = "127.0.0.1"
 """The only address the server listens on."""
 SHARE = "photos"
@@ -183,17 +185,6 @@ def _find(program: str) -> str | None:
     return None
 
 
-def _install_samba() -> str:
-    """apt-get install Debian's samba (an apt-get update first when the package is not known)."""
-    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    install = ["apt-get", "install", "-y", "--no-install-recommends", "samba"]
-    result = subprocess.run(install, env=env, capture_output=True, text=True, timeout=600)
-    if result.returncode != 0:
-        subprocess.run(["apt-get", "update"], env=env, capture_output=True, timeout=600)
-        result = subprocess.run(install, env=env, capture_output=True, text=True, timeout=600)
-    return (result.stdout + result.stderr).strip().splitlines()[-1] if result.returncode else ""
-
-
 def _free_port(first: int = FIRST_PORT, count: int = 100) -> int:
     for port in range(first, first + count):
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
@@ -236,7 +227,7 @@ def smb_server() -> Iterator[SambaServer]:
     """A real smbd on 127.0.0.1 serving ``photos`` (see the module docstring)."""
     smbd = _find("smbd")
     if smbd is None and os.geteuid() == 0 and shutil.which("apt-get"):
-        failure = _install_samba()
+        failure = apt_install("samba", timeout_s=600)
         smbd = _find("smbd")
         if smbd is None:
             _unavailable(f"smbd is missing and installing samba failed: {failure}")

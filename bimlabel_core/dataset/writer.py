@@ -179,14 +179,14 @@ def _build(site: str, batches: list[_Batch], settings: DatasetSettings, staging:
     from bimlabel_core.dataset.summary import SummaryCounter, summary_markdown
     from bimlabel_core.labels.coco import CocoFileWriter, category_records, image_record
 
-    keys, batch_of = _photo_keys(batches)
+    keys, batch_of, batch_labels = _photo_keys(batches)
     if settings.yolo:
         check_photo_names(keys)
     splits = split_indices(keys, [batches[b].date for b in batch_of], settings.ratios, settings.seed,
                            settings.split_by)
     categories = category_records(settings.categories)
     category_ids = {c["name"]: c["id"] for c in categories}
-    instances = _labels_by_category(batches, category_ids)
+    instances = _labels_by_category(batches, batch_labels, category_ids)
     listed = _listed_categories(categories, instances, settings.keep_empty_categories)
     dataset, crops = staging / "dataset", staging / "crops"
     crops.mkdir(parents=True)
@@ -236,11 +236,12 @@ CATEGORY_IDS_FILE = "category_ids.json"
 the value of its pixels in the semantic PNGs), its annotations and whether the COCO files list it."""
 
 
-def _labels_by_category(batches: list[_Batch], category_ids: dict[str, int]) -> dict[str, int]:
-    """Annotations per category over all batches, from their summaries (before any record is read)."""
+def _labels_by_category(batches: list[_Batch], batch_labels: list[dict[str, int]],
+                        category_ids: dict[str, int]) -> dict[str, int]:
+    """Annotations per category over all batches (batch_labels: each batch's, _photo_keys)."""
     totals = dict.fromkeys(category_ids, 0)
-    for batch in batches:
-        for category, count in labels_by_category(batch.folder).items():
+    for batch, counts in zip(batches, batch_labels, strict=True):
+        for category, count in counts.items():
             if category not in totals:
                 raise ValueError(f"labelled batch {batch.folder}: labels of category {category!r}, not one of the "
                                  f"dataset's {list(category_ids)}")
@@ -263,14 +264,16 @@ def _category_ids_json(categories: list[dict], instances: dict[str, int], listed
     return (json.dumps(rows, indent=1) + "\n").encode()
 
 
-def _photo_keys(batches: list[_Batch]) -> tuple[list[str], array]:
-    """The key ("date/name") of every photo of every batch, sorted, and the number of its batch; from
-    the batches' small summaries, not their records."""
-    keys, batch_of = [], array("I")
+def _photo_keys(batches: list[_Batch]) -> tuple[list[str], array, list[dict[str, int]]]:
+    """The key ("date/name") of every photo of every batch, sorted, and the number of its batch; and each
+    batch's labels per category. From the batches' small summaries (each read once), not their records."""
+    keys, batch_of, batch_labels = [], array("I"), []
     for b, batch in enumerate(batches):
-        for name in read_batch_summary(batch.folder)["visible_px"]:
+        summary = read_batch_summary(batch.folder)
+        for name in summary["visible_px"]:
             keys.append(f"{batch.date}/{check_photo_name(name, str(batch.folder))}")
             batch_of.append(b)
+        batch_labels.append(labels_by_category(batch.folder, summary))
     order = sorted(range(len(keys)), key=keys.__getitem__)
     keys, batch_of = [keys[i] for i in order], array("I", (batch_of[i] for i in order))
     del order
@@ -278,7 +281,7 @@ def _photo_keys(batches: list[_Batch]) -> tuple[list[str], array]:
         if keys[k] == keys[k + 1]:
             raise ValueError(f"photo {keys[k]} is in two batches: {batches[batch_of[k]].folder} and "
                              f"{batches[batch_of[k + 1]].folder}")
-    return keys, batch_of
+    return keys, batch_of, batch_labels
 
 
 class _BatchRecords:

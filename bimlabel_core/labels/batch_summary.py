@@ -57,9 +57,10 @@ def read_batch_summary(folder: str | Path) -> dict:
         raise ValueError(f"{path}: unreadable batch summary ({exc})") from None
 
 
-def labels_by_category(folder: str | Path) -> dict[str, int]:
-    """The batch's labels per category; from its records when its summary is older than that count."""
-    summary = read_batch_summary(folder)
+def labels_by_category(folder: str | Path, summary: Mapping | None = None) -> dict[str, int]:
+    """The batch's labels per category; from its records when its summary is older than that count.
+    summary: the folder's summary when the caller has read it already."""
+    summary = read_batch_summary(folder) if summary is None else summary
     if "labels_by_category" in summary:
         return summary["labels_by_category"]
     path = Path(folder) / RECORDS_FILE

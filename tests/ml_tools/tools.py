@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.apt_packages import apt_install
+
 VENV = Path(__file__).resolve().parents[2] / ".venv-mltools"
 READ_OUTPUT = Path(__file__).resolve().with_name("read_output.py")
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome")
@@ -31,13 +33,11 @@ def read_with(tool: str, *args: str | Path) -> dict:
 def chromium() -> str:
     """The path of a Chromium; Debian's package is installed when missing and the tests run as root."""
     found = next((shutil.which(name) for name in CHROMIUM_NAMES if shutil.which(name)), None)
+    failure = ""
     if found is None and os.geteuid() == 0 and shutil.which("apt-get"):
-        env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-        install = ["apt-get", "install", "-y", "--no-install-recommends", "chromium"]
-        if subprocess.run(install, env=env, capture_output=True, timeout=900).returncode != 0:
-            subprocess.run(["apt-get", "update"], env=env, capture_output=True, timeout=900)
-            subprocess.run(install, env=env, capture_output=True, timeout=900)
+        failure = apt_install("chromium")
         found = shutil.which("chromium")
     if found is None:
-        pytest.skip("no Chromium (apt-get install chromium, or run the tests as root to install it)")
+        reason = "no Chromium (apt-get install chromium, or run the tests as root to install it)"
+        pytest.skip(f"{reason}: installing it failed: {failure}" if failure else reason)
     return found
