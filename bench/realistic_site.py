@@ -19,6 +19,20 @@ KEYS = ("count", "matched", "missed", "extra", "p_o_mean", "p_o_p05", "iou_mean"
         "pixel_precision", "boundary_f_mean", "images_matched", "images_only_in_manual")
 
 
+OCCLUSION = ("points", "multiview")
+
+
+def _with_occlusion(site: Path, occlusion: str) -> Path:
+    """A copy of the site file as site demo_realistic_<occlusion> with [labels] occlusion (any value)."""
+    text = site.read_text()
+    if text.count('name = "demo_realistic"') != 1 or text.count("[labels]") != 1:
+        raise RuntimeError(f"{site}: not the realistic site file this benchmark knows")
+    text = text.replace('name = "demo_realistic"', f'name = "demo_realistic_{occlusion}"')
+    path = site.with_name(f"occlusion_{occlusion}.toml")
+    path.write_text(text.replace("[labels]", f'[labels]\nocclusion = "{occlusion}"'))
+    return path
+
+
 def _bimlabel(*args) -> None:
     result = subprocess.run([sys.executable, "-m", "flows.cli", *map(str, args)], capture_output=True, text=True)
     if result.returncode != 0:
@@ -66,9 +80,12 @@ def bench_realistic_site(quick: bool = False) -> Path:
             raise RuntimeError(f"{files['truth']}: {old} is not there once; the naive site would not be the design's")
         text = text.replace(old, new)
     naive.write_text(text)
+    sites = [files["truth"], naive, files["site"]]
+    for occlusion in OCCLUSION:  # the SfM site with each occlusion method
+        sites.append(_with_occlusion(files["site"], occlusion))
     out = WORK / "out"
     timings = {}
-    for site in (files["truth"], naive, files["site"]):
+    for site in sites:
         start = time.perf_counter()
         _bimlabel("label", site, "--out", out, "--quiet")
         timings[site.stem] = round(time.perf_counter() - start, 1)
@@ -82,7 +99,12 @@ def bench_realistic_site(quick: bool = False) -> Path:
                                             ("missing", "missing"))},
         "naive_true_poses": _validate(out, "demo_realistic_true_poses", truth),
         "naive_sfm_poses": _validate(out, "demo_realistic", truth),
+        **{f"{occlusion}_sfm_poses": _validate(out, f"demo_realistic_{occlusion}", truth) for occlusion in OCCLUSION},
+        "labelling_time_ratio": {occlusion: round(timings[f"occlusion_{occlusion}"] / timings["site"], 2)
+                                 for occlusion in OCCLUSION},
         "seconds": {"site_and_sfm": round(made_s, 1), **{f"label_{k}": v for k, v in timings.items()}},
-        "note": "naive: no occlusion handling, no pose refinement (#23 goals: precision >= 0.97, IoU >= 0.95)",
+        "note": "naive: no occlusion handling, no pose refinement; points / multiview: [labels] occlusion, "
+                "SfM poses (#23 goals: precision >= 0.97, IoU >= 0.95); labelling_time_ratio: the whole "
+                "bimlabel label run of the site with the method over the one without, 1280 x 960 photos",
     }
     return write_result("realistic_site", figures)

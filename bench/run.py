@@ -21,6 +21,7 @@ BENCHES = {
     "camera_per_photo": "bench.camera_per_photo:bench_camera_per_photo",
     "accuracy": "bench.accuracy:bench_accuracy",
     "realistic_site": "bench.realistic_site:bench_realistic_site",
+    "occlusion_cost": "bench.occlusion_cost:bench_occlusion_cost",
     "pipeline": "bench.pipeline:bench_pipeline",
 }
 """name -> module:function, run in this order (the longest last)."""

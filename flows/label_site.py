@@ -73,7 +73,8 @@ def label_observation(site_file: str, site_name: str, date: str, model_folder: s
     states = select_elements(model_folder, schedule, as_built, date, folder)
     plan = observation_batches(site_name, observation, site.labels,
                                replace(site.render, backend=backend, batch_size=batch_size), model_folder,
-                               categories, states["states"], cameras["cameras"], cameras["images"], photos, cache)
+                               categories, states["states"], cameras["cameras"], cameras["images"], photos, cache,
+                               cameras["points"])
     labelling = [_label(batch, plan, observation.images, site) for batch in plan.to_label]
     earlier = cached_batches(plan.labelled_folders, f"{site_name}-{date}") if plan.labelled_folders else []
     results = plan.in_order(earlier, [f.result() for f in _progress(labelling, f"{site_name} {date}")])
@@ -82,7 +83,7 @@ def label_observation(site_file: str, site_name: str, date: str, model_folder: s
 
 def _label(batch: PhotoBatch, plan: ObservationBatches, images: str, site: Site):
     """The batch's label task, after a fetch task of its photos when they are remote."""
-    fetched = fetch_photos.submit(list(batch.photos), images, site, plan.images_dir, batch.name) \
+    fetched = fetch_photos.submit([*batch.photos, *batch.neighbour_photos], images, site, plan.images_dir, batch.name) \
         if plan.images_in_cache else None
     return label_batch.submit(batch.job, plan.batches_dir, batch.name, fetched)
 

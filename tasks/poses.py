@@ -26,8 +26,8 @@ def observation_cameras(reconstruction: str, registration: RegistrationSpec, ifc
                         date: str, images: str, photos: list[RemoteFile], site: Site) -> dict:
     """The observation's camera table (computed once per inputs): ``cameras`` (its path), ``images``
     (posed photo names, matched to the listed ``photos`` by file name), ``skipped`` and ``registration``
-    (the residual report)."""
+    (the residual report) and ``points`` (the point table's path)."""
     summary = register_observation(reconstruction, registration, ifc_path, folder, photo_folder(images, photos, site))
     get_run_logger().info("%s: %d posed images, %d skipped, registration %s", date, len(summary["images"]),
                           len(summary["skipped"]), summary["method"])
-    return {key: summary[key] for key in ("cameras", "images", "skipped", "registration")}
+    return {key: summary[key] for key in ("cameras", "images", "skipped", "registration", "points")}

@@ -34,9 +34,12 @@ def label_batch(job: LabelJob, batches_dir: str, batch_name: str, fetched: dict 
     """The batch's folder, from the cache when its inputs are unchanged; photos that failed to fetch
     are reported as failed and not labelled."""
     failed_fetch = dict(map(tuple, (fetched or {}).get("failed", [])))
-    if failed_fetch:
+    own_failed = {n: r for n, r in failed_fetch.items() if n in job.image_names}
+    if failed_fetch:  # a neighbour (occlusion = "multiview") that failed is left out of the comparisons
         job = LabelJob(**{**job.__dict__, "image_names": tuple(n for n in job.image_names if n not in failed_fetch),
-                          "photo_versions": tuple(v for v in job.photo_versions if v[0] not in failed_fetch)})
+                          "photo_versions": tuple(v for v in job.photo_versions if v[0] not in failed_fetch),
+                          "neighbours": tuple((n, tuple(m for m in names if m not in failed_fetch))
+                                              for n, names in job.neighbours if n not in failed_fetch)})
     folder = job.batch_folder(batches_dir)
     cached = is_labelled_batch(folder)
     if cached:
@@ -45,7 +48,7 @@ def label_batch(job: LabelJob, batches_dir: str, batch_name: str, fetched: dict 
         from bimlabel_core.labels.label_batch import run_label_job  # numba, OpenCV: not needed for a cached batch
 
         summary = summarise_records(run_label_job(job, folder, labelling_state()))  # what it wrote, not read back
-    result = batch_result(folder, summary, cached, failed_fetch)
+    result = batch_result(folder, summary, cached, own_failed)
     get_run_logger().info("%s: %d photos, %d labels, %d failed%s", batch_name, result["images"], result["labels"],
                           len(result["failed"]), " (cached)" if cached else "")
     return result

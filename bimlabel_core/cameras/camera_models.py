@@ -166,6 +166,15 @@ def unsupported_for_rendering(camera: Camera) -> str | None:
     return None
 
 
+def rescaled(camera: Camera, width: int, height: int) -> Camera:
+    """The camera of the same lens at another image size (``pycolmap.Camera.rescale``: focal lengths and
+    principal point scaled per axis, distortion kept): a point projects to its pixel scaled by
+    width / camera.width and height / camera.height."""
+    colmap_camera = camera.to_pycolmap()
+    colmap_camera.rescale(int(width), int(height))
+    return Camera.from_pycolmap(colmap_camera)
+
+
 def img_from_cam(camera: Camera, points_cam: npt.ArrayLike) -> FloatArray:
     """Project camera-frame points to pixels, as ``pycolmap.Camera.img_from_cam`` (cheirality checked).
 

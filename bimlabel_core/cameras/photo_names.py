@@ -52,4 +52,5 @@ def renamed(poses: PoseSet, mapping: dict[str, str]) -> PoseSet:
     images = sorted((ImagePose(mapping.get(i.name, i.name), i.camera, i.cam_from_world) for i in poses.images),
                     key=lambda image: image.name)
     return PoseSet(tuple(images), poses.skipped, poses.points_sfm, poses.point_errors_px, poses.point_track_lengths,
-                   poses.mean_reprojection_error_px, poses.world_from_sfm, poses.source)
+                   poses.mean_reprojection_error_px, poses.world_from_sfm, poses.source,
+                   {mapping.get(name, name): rows for name, rows in poses.point_views.items()})

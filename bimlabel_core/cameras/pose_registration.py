@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from bimlabel_core.cameras.photo_names import photo_name_map, renamed
+from bimlabel_core.cameras.point_table import POINT_TABLE_FILE, POINT_VIEWS_FILE, write_point_table, write_point_views
 from bimlabel_core.cameras.poses import (
     PoseSet,
     camera_table,
@@ -101,9 +102,13 @@ def registration_report(poses: PoseSet, registration: Registration) -> dict:
 
 
 def write_observation_cameras(poses: PoseSet, registration: Registration, folder: Path) -> tuple[Path, dict]:
-    """cameras.parquet and registration.json in folder; returns the camera table's path and the report."""
+    """cameras.parquet, points.parquet and point_views.parquet (the sparse points in the BIM frame and which
+    photo sees which, cameras.point_table) and registration.json in folder; returns the camera table's path
+    and the report."""
     folder.mkdir(parents=True, exist_ok=True)
     path = write_camera_table(camera_table(poses), folder / "cameras.parquet")
+    write_point_table(poses, folder / POINT_TABLE_FILE)
+    write_point_views(poses, folder / POINT_VIEWS_FILE)
     report = registration_report(poses, registration)
     text = json.dumps(report, indent=1, sort_keys=True)
     write_bytes_atomically(folder / "registration.json", (text + "\n").encode())
@@ -157,20 +162,23 @@ def observation_cameras(reconstruction_dir: str | Path, spec: RegistrationSpec, 
     again. ``photos`` (the image folder's) name the images of a reconstruction that names them otherwise
     (cameras.photo_names), and give a GPS registration the photos' EXIF. Returns ``cameras`` (the table's
     path), ``images`` (posed image names, table order), ``skipped`` ([name, reason] pairs), ``method`` (of
-    the registration) and ``registration`` (the report of registration.json: residuals, scale, counts).
+    the registration), ``registration`` (the report of registration.json: residuals, scale, counts) and
+    ``points`` (the path of points.parquet).
     """
     folder = Path(folder)
     digest = observation_inputs_digest(reconstruction_dir, spec, ifc_path, photos)
     cameras, report, key = folder / "cameras.parquet", folder / "registration.json", folder / "cameras.digest"
-    if key.is_file() and key.read_text().strip() == digest and cameras.is_file() and report.is_file():
+    if key.is_file() and key.read_text().strip() == digest and cameras.is_file() and report.is_file() \
+            and (folder / POINT_TABLE_FILE).is_file() and (folder / POINT_VIEWS_FILE).is_file():
         summary = json.loads(report.read_text())
         names = read_parquet(cameras, columns=["image_name"]).column("image_name").to_pylist()
         if photos is None or not photo_name_map(names, photos.names):  # a COLMAP folder's digest has no
             return {"cameras": str(cameras), "images": names, "skipped": summary["skipped"],  # listing
-                    "method": summary["method"], "registration": summary}
+                    "method": summary["method"], "registration": summary, "points": str(folder / POINT_TABLE_FILE)}
     key.unlink(missing_ok=True)  # the outputs below are of new inputs until the digest says so
     poses, registration = register_reconstruction(reconstruction_dir, spec, ifc_path, photos)
     path, summary = write_observation_cameras(poses, registration, folder)
     write_bytes_atomically(key, (digest + "\n").encode())
     return {"cameras": str(path), "images": [p.name for p in poses.images],
-            "skipped": [list(s) for s in poses.skipped], "method": registration.method, "registration": summary}
+            "skipped": [list(s) for s in poses.skipped], "method": registration.method, "registration": summary,
+            "points": str(folder / POINT_TABLE_FILE)}

@@ -8,8 +8,8 @@ BIM frame in metres, through a similarity ``world_from_sfm``; the camera frame s
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
-from dataclasses import dataclass
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any
@@ -123,6 +123,9 @@ class PoseSet:
     """(4, 4) float64: the frame of ``cam_from_world`` relative to SfM (identity when loaded)."""
     source: str = ""
     """Where the poses came from (the model folder), for messages."""
+    point_views: Mapping[str, npt.NDArray[np.int64]] = field(default_factory=dict)
+    """Image name -> the rows of the points it observes (its track elements), where the reconstruction
+    gives tracks; empty where it does not."""
 
     @property
     def points_world(self) -> MatrixType:
@@ -177,6 +180,7 @@ class PoseSet:
             self.mean_reprojection_error_px,
             _read_only(similarity @ self.world_from_sfm, (4, 4)),
             self.source,
+            self.point_views,
         )
 
 
@@ -299,6 +303,14 @@ def pose_set_from_reconstruction(reconstruction: Any, source: str = "reconstruct
     xyz = np.array([p.xyz for p in points], dtype=np.float64).reshape(-1, 3)
     errors = np.array([p.error for p in points], dtype=np.float64)
     tracks = np.array([p.track.length() for p in points], dtype=np.int64)
+    seen_by = np.array([e.image_id for p in points for e in p.track.elements], np.int64)
+    rows = np.repeat(np.arange(len(points), dtype=np.int64), tracks)
+    order = np.argsort(seen_by, kind="stable")
+    ids, starts = np.unique(seen_by[order], return_index=True)
+    name_of = {image_id: str(reconstruction.images[image_id].name) for image_id in reconstruction.images}
+    ends = np.r_[starts[1:], len(order)] if len(starts) else starts
+    views = {name_of[int(i)]: rows[order][a:b] for i, a, b in zip(ids, starts, ends, strict=True)
+             if int(i) in name_of and name_of[int(i)] in usable}
     mean_error = float(reconstruction.compute_mean_reprojection_error()) if len(ids) else math.nan
     return PoseSet(
         tuple(usable[name] for name in sorted(usable)),
@@ -309,6 +321,7 @@ def pose_set_from_reconstruction(reconstruction: Any, source: str = "reconstruct
         mean_error,
         _read_only(np.eye(4), (4, 4)),
         source,
+        views,
     )
 
 

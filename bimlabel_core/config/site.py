@@ -40,6 +40,7 @@ _URL_PATTERN = re.compile(r"([A-Za-z][A-Za-z0-9+.-]*)://")
 _DATE_PATTERN = re.compile(r"\d{4}-\d{2}-\d{2}")
 
 SegmentationFormat = Literal["rle", "polygon", "polygon_pycocotools"]
+Occlusion = Literal["none", "points", "multiview"]
 """How an annotation's mask is written: compressed RLE (the contract's) or polygons."""
 SplitBy = Literal["image", "observation"]
 """What a split places: each photo on its own, or all photos of an observation date together."""
@@ -143,6 +144,13 @@ class LabelSettings:
     MMDetection); a mask with a hole stays RLE either way."""
     crops: bool = False
     """Also write a classification crop per label (OUT/<name>/crops/<category>/); decodes every photo."""
+    occlusion: Occlusion = "none"
+    """Leave out of every label the pixels where something the BIM does not hold stands in front of the
+    element: 'points' finds it from the reconstruction's points that lie in front of the rendered BIM
+    surface, grown into masks along the photo's edges (decodes every photo, at most 2048 px wide);
+    'multiview' compares each photo with up to 4 neighbouring photos through the BIM surface
+    (labels.multiview_occlusion: decodes them at most 800 px wide and renders their depth small);
+    'none' leaves labels as rendered. Both give each annotation a ``score``."""
 
 
 @dataclass(frozen=True)
@@ -561,13 +569,14 @@ def _cache(ctx: _Context, value: Any) -> CacheSettings:
 
 
 def _labels(ctx: _Context, value: Any) -> LabelSettings:
-    ctx.check_keys(value, "labels", ("min_visible_px", "min_visib_fract", "segmentation_format", "crops"))
+    ctx.check_keys(value, "labels", ("min_visible_px", "min_visib_fract", "segmentation_format", "crops", "occlusion"))
     return LabelSettings(
         min_visible_px=_int(ctx, value, "labels", "min_visible_px", LabelSettings.min_visible_px, minimum=0),
         min_visib_fract=_fraction(ctx, value, "labels", "min_visib_fract", LabelSettings.min_visib_fract),
         segmentation_format=_choice(ctx, value, "labels", "segmentation_format",
                                     LabelSettings.segmentation_format, get_args(SegmentationFormat)),
         crops=_flag(ctx, value, "labels", "crops", LabelSettings.crops),
+        occlusion=_choice(ctx, value, "labels", "occlusion", LabelSettings.occlusion, get_args(Occlusion)),
     )
 
 

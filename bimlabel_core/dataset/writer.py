@@ -375,7 +375,8 @@ def _annotations(record: dict, image_id: int, first_id: int, settings: DatasetSe
         annotations.append(annotation_record(
             element_label, image_id=image_id, ann_id=ann_id, category_id=category_id, ifc_guid=label["ifc_guid"],
             ifc_class=label["ifc_class"], px_count_all=label["px_count_all"],
-            segmentation_format=settings.segmentation_format))
+            segmentation_format=settings.segmentation_format,
+            **({"score": label["score"]} if "score" in label else {})))
         labels.append(element_label)
     return annotations, labels
 

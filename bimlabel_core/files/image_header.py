@@ -66,11 +66,17 @@ def _jpeg_size(path: Path, fh) -> tuple[int, int]:
         fh.seek(length - 2, 1)
 
 
-def read_photo(path: str | Path) -> np.ndarray:
-    """The decoded photo (h, w, 3) uint8 BGR; ValueError naming the file when it cannot be decoded."""
+def read_photo(path: str | Path, reduced: int = 1) -> np.ndarray:
+    """The decoded photo (h, w, 3) uint8 BGR; ValueError naming the file when it cannot be decoded.
+    reduced: 1, 2, 4 or 8: decoded at that fraction of its size, rounded up (JPEG decodes it at a
+    fraction of the cost of the full size)."""
     import cv2
 
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    flags = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+             8: cv2.IMREAD_REDUCED_COLOR_8}
+    if reduced not in flags:
+        raise ValueError(f"read_photo: reduced must be 1, 2, 4 or 8, got {reduced}")
+    image = cv2.imread(str(path), flags[reduced])
     if image is None:
         raise ValueError(f"{path}: the photo cannot be decoded (corrupt or not an image)")
     return image

@@ -119,12 +119,16 @@ def annotation_record(label: ElementLabel, *, image_id: int, ann_id: int, catego
                       ifc_class: str, px_count_all: int,
                       segmentation_format: SegmentationFormat = LabelSettings.segmentation_format,
                       amodal_rle: RleDict | npt.NDArray[np.bool_] | None = None,
-                      amodal_bbox: Sequence[float] | None = None) -> dict[str, Any]:
+                      amodal_bbox: Sequence[float] | None = None, score: float | None | object = ...
+                      ) -> dict[str, Any]:
     """One COCO annotation with the contract's fields, in this order:
 
     id, image_id, category_id, segmentation, area, bbox, iscrowd, ifc_guid, ifc_class, visib_fract,
-    px_count_visib, px_count_all, convex_hull, attributes (the extra fields again: :data:`ATTRIBUTE_FIELDS`)
-    [, amodal_segmentation] [, bbox_amodal].
+    px_count_visib, px_count_all, convex_hull, attributes (the extra fields again: :data:`ATTRIBUTE_FIELDS`,
+    and score where given) [, amodal_segmentation] [, bbox_amodal] [, score].
+
+    score: given only with ``[labels] occlusion``: the share of the label that the data confirms (the
+    photo's neighbours agree, or the points on it lie on the BIM surface); None where nothing could tell.
 
     segmentation is the compressed RLE of the visible mask, or with segmentation_format="polygon" one
     polygon per part through its boundary pixels' centres (polygon_tracing.coco_polygons: cv2.fillPoly
@@ -160,6 +164,10 @@ def annotation_record(label: ElementLabel, *, image_id: int, ann_id: int, catego
         "convex_hull": convex_hull(label),
     }
     record["attributes"] = {key: record[key] for key in ATTRIBUTE_FIELDS}
+    if score is not ...:
+        if score is not None and not 0.0 <= float(score) <= 1.0:
+            raise ValueError(f"element {label.element}: score must be in [0, 1] or None, got {score!r}")
+        record["attributes"]["score"] = None if score is None else float(score)
     if amodal_rle is not None:
         amodal = _amodal_label(amodal_rle, label)
         record["amodal_segmentation"] = amodal.rle
@@ -171,6 +179,8 @@ def annotation_record(label: ElementLabel, *, image_id: int, ann_id: int, catego
             raise ValueError(f"element {label.element}: amodal_bbox must be finite [x, y, w >= 0, h >= 0],"
                              f" got {list(amodal_bbox)}")
         record["bbox_amodal"] = box
+    if score is not ...:
+        record["score"] = record["attributes"]["score"]
     return record
 
 

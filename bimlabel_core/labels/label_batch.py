@@ -29,6 +29,7 @@ from bimlabel_core.labels.coco import LabelFilter
 from bimlabel_core.labels.element_labels import extract_labels
 from bimlabel_core.labels.label_job import LabelJob
 from bimlabel_core.labels.labelling_state import LabellingState
+from bimlabel_core.labels.occlusion_step import MultiviewOcclusion, PointsOcclusion, occlusion_step
 from bimlabel_core.labels.photo_outputs import (
     instance_png_table,
     semantic_png_table,
@@ -64,6 +65,7 @@ def run_label_job(job: LabelJob, out_folder: Path, state: LabellingState) -> dic
     semantic_table = np.where(labelled, category_id, UNLABELLED_SEMANTIC).astype(np.int64)
     guid, ifc_class = model.column("global_id"), model.column("ifc_class")
     label_filter = LabelFilter(min_visible_px=job.min_visible_px, min_visib_fract=job.min_visib_fract)
+    occlusion = occlusion_step(job, poses)
     records = {"images": [], "failed": []}
 
     def write(tmp: Path) -> None:
@@ -76,7 +78,7 @@ def run_label_job(job: LabelJob, out_folder: Path, state: LabellingState) -> dic
                     try:
                         records["images"].append(_label_one(job, name, poses, renderer, labelled, semantic_table,
                                                             category_of, guid, ifc_class, label_filter, tmp,
-                                                            state, scratch, decodes))
+                                                            state, scratch, decodes, occlusion))
                     except ValueError as exc:
                         records["failed"].append([name, str(exc)])
         finally:
@@ -122,9 +124,10 @@ def _decorate(job, name, photo, kept, chosen, category_of, guid, tmp: Path) -> N
 
 def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of, guid, ifc_class,
                label_filter, tmp: Path, state: LabellingState, scratch: ScratchBuffers,
-               decodes: Future[None]) -> dict:
+               decodes: Future[None], occlusion: PointsOcclusion | MultiviewOcclusion | None = None) -> dict:
     """One photo's record, its label PNGs written; ValueError naming it when it cannot be labelled.
-    decodes: the photo's decode check, waited for after the render and before anything is written."""
+    decodes: the photo's decode check, waited for after the render and before anything is written.
+    occlusion: the points that find unmodelled occluders (None: labels as rendered)."""
     if name not in poses:
         raise ValueError(f"{name}: no pose in {job.cameras_path}")
     png_name = label_png_name(name)
@@ -134,8 +137,17 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
     if (width, height) != (pose.camera.width, pose.camera.height):
         raise ValueError(f"{photo}: the photo is {width} x {height} px but its camera is "
                          f"{pose.camera.width} x {pose.camera.height} px")
+    scores = None
+    if occlusion is not None:
+        with state.compute_slots.slot():
+            rendering = renderer.render(pose.camera, pose.cam_from_world, scratch, with_depth=True)
+        decodes.result()  # the occluder mask decodes the photo
+        index = rendering.element_index
+        evidence = occlusion.hide(name, photo, pose, index, rendering.depth_m, renderer, state)
+        del rendering
     with state.compute_slots.slot():
-        index = renderer.render(pose.camera, pose.cam_from_world, scratch, with_depth=False).element_index
+        if occlusion is None:
+            index = renderer.render(pose.camera, pose.cam_from_world, scratch, with_depth=False).element_index
         labels = extract_labels(index)
         visible_px = {e: label.area_px for e, label in labels.items()}  # every element in the buffer
         wanted = [e for e in sorted(labels) if labelled[e]]
@@ -145,6 +157,8 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
             if sized else {}
     decodes.result()  # raises the check's ValueError (naming the photo) when its pixels do not decode
     kept = sorted((e for e in sized if label_filter.keeps(labels[e], full[e])), key=lambda e: guid[e])
+    if occlusion is not None:
+        scores = occlusion.scores(evidence, index, kept)
     table = semantic_table.copy()
     filtered = np.setdiff1d(np.array(wanted, np.int64), np.array(kept, np.int64))
     table[filtered] = UNLABELLED_SEMANTIC
@@ -173,7 +187,8 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
         "labels": [{"element": int(e), "ifc_guid": guid[e], "ifc_class": ifc_class[e],
                     "category": category_of[e], "area_px": labels[e].area_px,
                     "bbox_xywh": list(labels[e].bbox_xywh), "counts": labels[e].counts,
-                    "px_count_all": int(full[e])} for e in kept],
+                    "px_count_all": int(full[e]), **({} if scores is None else {"score": scores[e]})}
+                   for e in kept],
         "visible_px": {guid[e]: int(c) for e, c in sorted(visible_px.items())},
         "ties": ties,
     }

@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from bimlabel_core.cameras.point_table import POINT_VIEWS_FILE
 from bimlabel_core.cameras.poses import read_camera_table
 from bimlabel_core.config.site import LabelSettings, RenderSettings
 from bimlabel_core.files.digests import digest_of, file_digest
@@ -62,25 +63,44 @@ class LabelJob:
     camera_rows: tuple[CameraRow, ...] = ()
     """The rows of the batch's photos in the camera table (camera_rows_by_name): part of the cache key,
     in the order of image_names, so that a changed pose or lens labels the batch again."""
+    occlusion: str = LabelSettings.occlusion
+    """[labels] occlusion: 'none', 'points' (occluders found from the points of ``points_path``) or
+    'multiview' (from the photos of ``neighbours``)."""
+    points_path: str = ""
+    """The observation's point table (cameras.point_table) in the BIM frame; read when occlusion is 'points'."""
+    neighbours: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    """(photo, the photos it is compared with: labels.view_neighbours) per photo of the batch, when
+    occlusion is 'multiview'; their rows of the camera table and their versions are in camera_rows and
+    photo_versions, so that a moved or replaced neighbour labels the batch again."""
 
     def cache_key(self) -> str:
         """Hash of everything the output depends on (file contents, not their paths or mtimes)."""
         fields = asdict(self)
-        for name in ("states_path", "cameras_path", "images_dir", "model_folder", "camera_rows"):
+        for name in ("states_path", "cameras_path", "images_dir", "model_folder", "camera_rows", "points_path"):
             fields.pop(name)
-        return digest_of({
-            "version": BATCH_VERSION, "fields": fields, "model": Path(self.model_folder).name,
-            "states": file_digest([self.states_path]), "cameras": self._camera_rows(),
-        })
+        key = {"version": BATCH_VERSION, "fields": fields, "model": Path(self.model_folder).name,
+               "states": file_digest([self.states_path]), "cameras": self._camera_rows()}
+        if self.occlusion == "none":
+            fields.pop("occlusion")  # the key of a batch without occlusion is what it was before the setting
+            fields.pop("neighbours")
+        if self.occlusion == "points":
+            key["points"] = file_digest([self.points_path, Path(self.points_path).with_name(POINT_VIEWS_FILE)])
+        return digest_of(key)
 
     def batch_folder(self, batches_dir: str | Path) -> Path:
         """Where this batch's output lives in the cache: named by its cache key."""
         return Path(batches_dir) / self.cache_key()[:32]
 
+    def neighbour_names(self) -> list[str]:
+        """The photos the batch's photos are compared with that are not in the batch, sorted."""
+        own = set(self.image_names)
+        return sorted({n for _, names in self.neighbours for n in names} - own)
+
     def _camera_rows(self) -> list[CameraRow]:
         by_name = {row[0]: row for row in self.camera_rows}
-        rows = [by_name[name] for name in self.image_names if name in by_name]
-        missing = set(self.image_names) - set(by_name)
+        wanted = [*self.image_names, *self.neighbour_names()]
+        rows = [by_name[name] for name in wanted if name in by_name]
+        missing = set(wanted) - set(by_name)
         if missing:
             raise ValueError(f"{self.cameras_path}: the batch's job has no camera row for "
                              f"{', '.join(sorted(missing))}")

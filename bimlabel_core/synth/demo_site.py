@@ -100,7 +100,12 @@ def make_demo_site(folder: str | Path, settings: DemoSettings = DemoSettings(), 
             photos.write(camera, pose, folder / "photos" / date / name,
                          effects=settings.effects if settings.realistic else None,
                          seed=settings.seed * 1_000_003 + d * 1000 + k)
-        truth = write_reconstruction(folder / "truth" / date, camera, names, poses)
+        seen = None
+        if settings.realistic:  # the points a perfect SfM would give, for occlusion = "points" without SfM
+            from bimlabel_core.synth.surface_points import seen_surface_points
+
+            seen = seen_surface_points(_subset(world, states.exists), camera, names, poses, seed=settings.seed + d)
+        truth = write_reconstruction(folder / "truth" / date, camera, names, poses, seen)
         truth_observations.append(_observation(date, truth, "\"identity\"", folder))
         if run_sfm:
             from bimlabel_core.synth.sfm import run_sfm as sfm
@@ -123,10 +128,12 @@ def _subset(model, keep: np.ndarray):
                     model.source_files)
 
 
-def write_reconstruction(folder: Path, camera: Camera | list[Camera], names: list[str], poses: list[np.ndarray]
-                         ) -> Path:
+def write_reconstruction(folder: Path, camera: Camera | list[Camera], names: list[str], poses: list[np.ndarray],
+                         points: tuple[np.ndarray, list[list[tuple[int, np.ndarray]]]] | None = None) -> Path:
     """A COLMAP text model: one image per name with its pose (SfM frame = BIM frame), all seen by one
-    camera, or with a list of cameras each by its own (COLMAP's default without single_camera)."""
+    camera, or with a list of cameras each by its own (COLMAP's default without single_camera).
+    points: (xyz (n, 3), per point [(image index, pixel)]) as surface_points.seen_surface_points gives them,
+    written as points3D with their tracks (error 0.5 px)."""
     import pycolmap
 
     reconstruction = pycolmap.Reconstruction()
@@ -137,9 +144,23 @@ def write_reconstruction(folder: Path, camera: Camera | list[Camera], names: lis
         cam = each.to_pycolmap()
         cam.camera_id = camera_id
         reconstruction.add_camera_with_trivial_rig(cam)
+    xyz, views = points if points is not None else (np.zeros((0, 3)), [])
+    observed: list[list[tuple[int, np.ndarray]]] = [[] for _ in names]  # per image: (point, pixel)
+    for p, seen in enumerate(views):
+        for k, pixel in seen:
+            observed[k].append((p, pixel))
     for image_id, (name, pose) in enumerate(zip(names, poses, strict=True), start=1):
-        image = pycolmap.Image(name=name, camera_id=image_id if len(cameras) > 1 else 1, image_id=image_id)
+        image = pycolmap.Image(name=name, camera_id=image_id if len(cameras) > 1 else 1, image_id=image_id,
+                               points2D=pycolmap.Point2DList([pycolmap.Point2D(np.asarray(px, np.float64))
+                                                              for _, px in observed[image_id - 1]]))
         reconstruction.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pose))
+    slot = {(k, p): i for k, seen in enumerate(observed) for i, (p, _) in enumerate(seen)}
+    for p, seen in enumerate(views):
+        track = pycolmap.Track()
+        for k, _ in seen:
+            track.add_element(k + 1, slot[(k, p)])
+        point_id = reconstruction.add_point3D(np.asarray(xyz[p], np.float64), track, np.full(3, 128, np.uint8))
+        reconstruction.points3D[point_id].error = 0.5
     folder.mkdir(parents=True, exist_ok=True)
     reconstruction.write_text(str(folder))
     return folder

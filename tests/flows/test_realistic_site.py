@@ -14,9 +14,10 @@ from tests.flows.test_label_site import SMALL, bimlabel
 
 @pytest.fixture(scope="module")
 def realistic(tmp_path_factory):
-    """The site and its truth labelled with the true poses; (site files, OUT, validate --json)."""
+    """The site and its truth labelled with the true poses; (site files, OUT, validate --json). One date,
+    8 photos a ring: neighbours 45 degrees apart, close enough for occlusion = "multiview"."""
     root = tmp_path_factory.mktemp("realistic")
-    files = make_demo_site(root / "site", dataclasses.replace(SMALL, realistic=True), run_sfm=False)
+    files = make_demo_site(root / "site", dataclasses.replace(SMALL, realistic=True, photos_per_ring=8, dates=("2026-06-15",)), run_sfm=False)
     out = root / "out"
     for site in (files["site"], files["truth"]):
         result = bimlabel("label", site, "--out", out, "--quiet")
@@ -53,5 +54,59 @@ def test_naive_labels_of_the_realistic_site_cover_occluders_which_precision_sees
     assert summary["matched_by_ifc_guid"] == summary["matched"] > 100
     assert summary["p_o_mean"] > 0.9  # the paper's measure hardly moves ...
     assert summary["precision_mean"] < 0.95 and summary["pixel_precision"] < 0.9  # ... precision does
-    assert summary["precision_mean"] < summary["p_o_mean"] - 0.03 and summary["iou_mean"] < 0.95
+    assert summary["precision_mean"] < summary["p_o_mean"] - 0.02 and summary["iou_mean"] < 0.95
     assert summary["extra"] > 0  # labels of the missing elements and of elements hidden behind occluders
+
+
+def _variant(files, out, root, name: str, occlusion: str) -> dict:
+    """The site labelled with [labels] occlusion = `occlusion` as site `name`; its validate --json."""
+    text = files["site"].read_text().replace('name = "demo_realistic"', f'name = "{name}"', 1)
+    assert "[labels]" in text
+    site = files["site"].with_name(f"{name}.toml")
+    site.write_text(text.replace("[labels]", f'[labels]\nocclusion = "{occlusion}"', 1))
+    result = bimlabel("label", site, "--out", out, "--quiet")
+    assert result.returncode == 0, result.stderr
+    documents = [json.loads((out / name / "dataset" / "annotations" / f"instances_{s}.json").read_text())
+                 for s in ("train", "val", "test")]
+    merged = {k: [r for d in documents for r in d[k]] for k in ("images", "annotations")}
+    merged["categories"] = documents[0]["categories"]
+    (root / f"{name}.json").write_text(json.dumps(merged))
+    result = bimlabel("validate", root / f"{name}.json", root / "demo_realistic_truth.json", "--json")
+    assert result.returncode == 0, result.stderr
+    return {"summary": json.loads(result.stdout), "annotations": merged["annotations"], "site": site}
+
+
+@pytest.mark.parametrize("occlusion", ["points", "multiview"])
+def test_occlusion_takes_the_occluders_out_of_the_labels_and_scores_each_label(realistic, occlusion):
+    files, out, naive = realistic
+    root = out.parent
+    found = _variant(files, out, root, f"demo_realistic_{occlusion}", occlusion)
+    summary = found["summary"]
+    assert summary["pixel_precision"] > naive["pixel_precision"] + 0.01  # occluded pixels left out ...
+    assert summary["p_o_mean"] > naive["p_o_mean"] - 0.05  # ... without losing much of the elements
+    scores = [a["score"] for a in found["annotations"]]
+    assert all(s is None or 0.0 <= s <= 1.0 for s in scores) and any(s is not None and s > 0.5 for s in scores)
+    assert all(a["attributes"]["score"] == a["score"] for a in found["annotations"])
+    naive_visible = {(a["image_id"], a["ifc_guid"]): a["visib_fract"] for a in _annotations(out, "demo_realistic")}
+    lower = [a["visib_fract"] < naive_visible[(a["image_id"], a["ifc_guid"])] - 1e-9 for a in found["annotations"]
+             if (a["image_id"], a["ifc_guid"]) in naive_visible]
+    assert any(lower) and not any(a["visib_fract"] > naive_visible.get((a["image_id"], a["ifc_guid"]), 1.0) + 1e-9
+                                  for a in found["annotations"])  # occluded pixels count as hidden
+    name = f"demo_realistic_{occlusion}"
+    before = (out / name / "dataset" / "annotations" / "instances_train.json").read_bytes()
+    rerun = bimlabel("label", found["site"], "--out", out, "--quiet")
+    assert rerun.returncode == 0, rerun.stderr
+    report = json.loads((out / name / "report" / "run.json").read_text())
+    assert all(o["cached_batches"] == o["batches"] for o in report["observations"])
+    assert (out / name / "dataset" / "annotations" / "instances_train.json").read_bytes() == before
+
+
+def _annotations(out, name: str) -> list[dict]:
+    return [a for s in ("train", "val", "test")
+            for a in json.loads((out / name / "dataset" / "annotations" / f"instances_{s}.json").read_text())
+            ["annotations"]]
+
+
+def test_naive_labels_carry_no_score(realistic):
+    _, out, _ = realistic
+    assert not any("score" in a or "score" in a["attributes"] for a in _annotations(out, "demo_realistic"))

@@ -149,6 +149,12 @@ def test_optional_sections_fall_back_to_documented_defaults(tmp_path):
     assert (site.render.backend, site.render.batch_size) == ("numba", 16)
 
 
+@pytest.mark.parametrize("occlusion", ["none", "points", "multiview"])
+def test_the_occlusion_methods_parse(tmp_path, occlusion):
+    site = read_site(_write(tmp_path, _site(tail=f'[labels]\nocclusion = "{occlusion}"\n')))
+    assert site.labels.occlusion == occlusion and LabelSettings().occlusion == "none"
+
+
 def test_observations_for_selects_dates_in_file_order_and_names_an_unknown_date(tmp_path):
     site = read_site(_write(tmp_path, FULL_SITE))
     assert site.observations_for(None) == site.observations
@@ -224,6 +230,8 @@ BAD_SITES = {
     "unknown backend": (_site(tail='[render]\nbackend = "vulkan"\n'), r"render\.backend: 'vulkan' is not"),
     "zero batch": (_site(tail="[render]\nbatch_size = 0\n"), r"render\.batch_size: expected an integer >= 1"),
     "bad fraction": (_site(tail="[labels]\nmin_visib_fract = 1.5\n"), r"labels\.min_visib_fract: expected"),
+    "unknown occlusion": (_site(tail='[labels]\nocclusion = "depth"\n'),
+                          r"labels\.occlusion: 'depth' is not one of none, points, multiview"),
     "no observations": (HEAD + "observations = []\n", r"observations: expected one or more"),
     "not TOML": ("name = \n", r"not valid TOML"),
 }

@@ -49,3 +49,42 @@ def test_a_job_without_the_row_of_one_of_its_photos_has_no_key(tmp_path):
     rows = camera_rows_by_name(cameras)
     with pytest.raises(ValueError, match=r"a\.parquet: the batch's job has no camera row for p1\.jpg"):
         _job(tmp_path, cameras, rows=(rows["p0.jpg"],)).cache_key()
+
+
+def _points(folder, shift_m: float = 0.0):
+    """A point table and its views file in folder (as the observation writes them)."""
+    from bimlabel_core.cameras.point_table import POINT_TABLE_FILE, POINT_VIEWS_FILE, write_point_table, write_point_views
+    from bimlabel_core.cameras.poses import pose_set_from_images
+
+    folder.mkdir(exist_ok=True)
+    poses = pose_set_from_images([("p0.jpg", CAMERA, np.hstack([np.eye(3), [[0.0], [0.0], [5.0]]]))],
+                                 points_sfm=[[0.0, 0.0, 1.0 + shift_m]])
+    write_point_table(poses, folder / POINT_TABLE_FILE)
+    write_point_views(poses, folder / POINT_VIEWS_FILE)
+    return folder / POINT_TABLE_FILE
+
+
+def test_the_key_of_a_job_without_occlusion_is_what_it_was_before_the_setting(tmp_path):
+    import dataclasses
+
+    cameras = _table(tmp_path / "a.parquet")
+    job = _job(tmp_path, cameras)
+    points = _points(tmp_path / "obs")
+    assert dataclasses.replace(job, points_path=str(points)).cache_key() == job.cache_key()
+    with_points = dataclasses.replace(job, occlusion="points", points_path=str(points))
+    assert with_points.cache_key() != job.cache_key()
+    moved = dataclasses.replace(with_points, points_path=str(_points(tmp_path / "moved", shift_m=0.01)))
+    assert moved.cache_key() != with_points.cache_key()  # a changed point labels the batch again
+
+
+def test_a_moved_neighbour_of_a_multiview_job_changes_its_key(tmp_path):
+    import dataclasses
+
+    def job(table):
+        rows = tuple(camera_rows_by_name(table).values())
+        return dataclasses.replace(_job(tmp_path, table, names=("p0.jpg",), rows=rows), occlusion="multiview",
+                                   neighbours=(("p0.jpg", ("p1.jpg",)),))
+
+    key = job(_table(tmp_path / "a.parquet")).cache_key()
+    assert job(_table(tmp_path / "b.parquet", shift_m=0.001)).cache_key() != key  # p1, the neighbour, moved
+    assert job(_table(tmp_path / "a.parquet")).neighbour_names() == ["p1.jpg"]
