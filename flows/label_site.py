@@ -62,7 +62,7 @@ def label_observation(site_file: str, site_name: str, date: str, model_folder: s
     reconstruction = local_input(observation.reconstruction, site, cache, f"{date}-reconstruction")
     photos = list_photos(observation.images, site)
     cameras = observation_cameras(reconstruction, observation.registration, ifc_paths[0], folder, date,
-                                  observation.images, photos, site)
+                                  observation.images, photos, site, model_folder)
     if observation.as_built == COMPUTED:
         as_built = computed_as_built(model_folder, reconstruction, cameras["registration"]["world_from_sfm"], folder,
                                      date)

@@ -23,11 +23,16 @@ def photo_folder(images: str, photos: list[RemoteFile], site: Site) -> PhotoFold
 
 @task(cache_policy=NO_CACHE, task_run_name="poses-{date}")
 def observation_cameras(reconstruction: str, registration: RegistrationSpec, ifc_path: str, folder: str,
-                        date: str, images: str, photos: list[RemoteFile], site: Site) -> dict:
+                        date: str, images: str, photos: list[RemoteFile], site: Site, model_folder: str) -> dict:
     """The observation's camera table (computed once per inputs): ``cameras`` (its path), ``images``
     (posed photo names, matched to the listed ``photos`` by file name), ``skipped`` and ``registration``
     (the residual report) and ``points`` (the point table's path)."""
-    summary = register_observation(reconstruction, registration, ifc_path, folder, photo_folder(images, photos, site))
+    summary = register_observation(reconstruction, registration, ifc_path, folder, photo_folder(images, photos, site),
+                                   site.poses.refine, model_folder)
     get_run_logger().info("%s: %d posed images, %d skipped, registration %s", date, len(summary["images"]),
                           len(summary["skipped"]), summary["method"])
+    refinement = summary["registration"].get("refinement")
+    if refinement is not None:
+        get_run_logger().info("%s: registration refinement %s: %s", date,
+                              "applied" if refinement["applied"] else "not applied", refinement["reason"])
     return {key: summary[key] for key in ("cameras", "images", "skipped", "registration", "points")}

@@ -19,7 +19,7 @@ from bimlabel_core.cameras.poses import (
     write_camera_table,
 )
 from bimlabel_core.cameras.registration import Registration, registration_from_spec
-from bimlabel_core.config.site import GPS_TOLERANCE_M, RegistrationSpec
+from bimlabel_core.config.site import GPS_TOLERANCE_M, PoseSettings, RegistrationSpec
 from bimlabel_core.files.atomic_files import write_bytes_atomically
 from bimlabel_core.files.digests import file_digest
 from bimlabel_core.files.parquet_tables import read_parquet
@@ -101,7 +101,8 @@ def registration_report(poses: PoseSet, registration: Registration) -> dict:
     }
 
 
-def write_observation_cameras(poses: PoseSet, registration: Registration, folder: Path) -> tuple[Path, dict]:
+def write_observation_cameras(poses: PoseSet, registration: Registration, folder: Path,
+                              refinement: dict | None = None) -> tuple[Path, dict]:
     """cameras.parquet, points.parquet and point_views.parquet (the sparse points in the BIM frame and which
     photo sees which, cameras.point_table) and registration.json in folder; returns the camera table's path
     and the report."""
@@ -110,6 +111,9 @@ def write_observation_cameras(poses: PoseSet, registration: Registration, folder
     write_point_table(poses, folder / POINT_TABLE_FILE)
     write_point_views(poses, folder / POINT_VIEWS_FILE)
     report = registration_report(poses, registration)
+    if refinement is not None:  # world_from_sfm: what the poses were moved by, the refinement included
+        report["refinement"] = refinement
+        report["world_from_sfm"] = np.asarray(poses.world_from_sfm).round(9).tolist()
     text = json.dumps(report, indent=1, sort_keys=True)
     write_bytes_atomically(folder / "registration.json", (text + "\n").encode())
     return path, json.loads(text)  # as a rerun reads it back
@@ -155,18 +159,25 @@ def observation_inputs_digest(reconstruction_dir: str | Path, spec: Registration
 
 
 def observation_cameras(reconstruction_dir: str | Path, spec: RegistrationSpec, ifc_path: str | Path | None,
-                        folder: str | Path, photos: PhotoFolder | None = None) -> dict:
+                        folder: str | Path, photos: PhotoFolder | None = None, refine: str = PoseSettings.refine,
+                        model_folder: str | Path | None = None) -> dict:
     """The observation's cameras.parquet and registration.json in folder, computed once per inputs.
 
     A rerun whose inputs hash as before reads the summary back instead of reading the reconstruction
     again. ``photos`` (the image folder's) name the images of a reconstruction that names them otherwise
-    (cameras.photo_names), and give a GPS registration the photos' EXIF. Returns ``cameras`` (the table's
+    (cameras.photo_names), and give a GPS registration the photos' EXIF. ``refine = "icp"``
+    ([poses] refine) refines the registration against the surface of the model in ``model_folder`` (the
+    model cache's, bim.model_cache). Returns ``cameras`` (the table's
     path), ``images`` (posed image names, table order), ``skipped`` ([name, reason] pairs), ``method`` (of
     the registration), ``registration`` (the report of registration.json: residuals, scale, counts) and
     ``points`` (the path of points.parquet).
     """
     folder = Path(folder)
     digest = observation_inputs_digest(reconstruction_dir, spec, ifc_path, photos)
+    if refine != "none":  # the model folder is named by the hash of the IFC files
+        if model_folder is None:
+            raise ValueError(f"[poses] refine = {refine!r} needs the model")
+        digest = file_digest([], f"{digest}:{refine}:{Path(model_folder).name}")
     cameras, report, key = folder / "cameras.parquet", folder / "registration.json", folder / "cameras.digest"
     if key.is_file() and key.read_text().strip() == digest and cameras.is_file() and report.is_file() \
             and (folder / POINT_TABLE_FILE).is_file() and (folder / POINT_VIEWS_FILE).is_file():
@@ -177,7 +188,16 @@ def observation_cameras(reconstruction_dir: str | Path, spec: RegistrationSpec, 
                     "method": summary["method"], "registration": summary, "points": str(folder / POINT_TABLE_FILE)}
     key.unlink(missing_ok=True)  # the outputs below are of new inputs until the digest says so
     poses, registration = register_reconstruction(reconstruction_dir, spec, ifc_path, photos)
-    path, summary = write_observation_cameras(poses, registration, folder)
+    refinement = None
+    if refine == "icp":
+        from bimlabel_core.bim.model_cache import read_cached_model
+        from bimlabel_core.cameras.pose_refinement import refine_registration
+
+        model = read_cached_model(Path(model_folder))
+        poses, refinement = refine_registration(poses, model.vertices_m, model.faces)
+    elif refine != "none":
+        raise ValueError(f"[poses] refine {refine!r} is not one of none, icp")
+    path, summary = write_observation_cameras(poses, registration, folder, refinement)
     write_bytes_atomically(key, (digest + "\n").encode())
     return {"cameras": str(path), "images": [p.name for p in poses.images],
             "skipped": [list(s) for s in poses.skipped], "method": registration.method, "registration": summary,

@@ -41,6 +41,7 @@ _DATE_PATTERN = re.compile(r"\d{4}-\d{2}-\d{2}")
 
 SegmentationFormat = Literal["rle", "polygon", "polygon_pycocotools"]
 Occlusion = Literal["none", "points", "multiview"]
+PoseRefinement = Literal["none", "icp"]
 """How an annotation's mask is written: compressed RLE (the contract's) or polygons."""
 SplitBy = Literal["image", "observation"]
 """What a split places: each photo on its own, or all photos of an observation date together."""
@@ -154,6 +155,16 @@ class LabelSettings:
 
 
 @dataclass(frozen=True)
+class PoseSettings:
+    """``[poses]``: what is done to each observation's registered poses."""
+
+    refine: PoseRefinement = "none"
+    """'icp': the registration is refined by trimmed point-to-plane ICP of the reconstruction's points
+    against the BIM surface (cameras.pose_refinement), bounded, and applied only where it brings the
+    points closer to the surface; reported in registration.json. 'none': the registration as it is."""
+
+
+@dataclass(frozen=True)
 class SplitSettings:
     """``[split]``: how images are divided into train, val and test."""
 
@@ -254,6 +265,7 @@ class Site:
     storage: Mapping[str, StorageConfig] = field(default_factory=dict)
     """Protocol -> its ``[storage.<protocol>]`` table."""
     labels: LabelSettings = LabelSettings()
+    poses: PoseSettings = PoseSettings()
     split: SplitSettings = SplitSettings()
     render: RenderSettings = RenderSettings()
     dataset: DatasetConfig = DatasetConfig()
@@ -286,7 +298,7 @@ class Site:
 
 
 TOP_LEVEL_KEYS = ("name", "ifc", "schedule", "categories", "storage", "observations", "labels", "split",
-                  "render", "dataset", "model", "cache")
+                  "render", "dataset", "model", "cache", "poses")
 CACHE_KEYS = ("folder", "size_limit_gb")
 DATASET_KEYS = ("photos", "yolo", "keep_empty_categories")
 MODEL_KEYS = ("ifczip_max_mb", "ifczip_max_ratio")
@@ -331,6 +343,7 @@ def read_site(path: str | os.PathLike[str]) -> Site:
         categories=ctx.optional_location(data, "categories"),
         storage=MappingProxyType(_storage(ctx, data.get("storage", {}))),
         labels=_labels(ctx, data.get("labels", {})),
+        poses=_poses(ctx, data.get("poses", {})),
         split=_split(ctx, data.get("split", {})),
         render=_render(ctx, data.get("render", {})),
         dataset=_dataset(ctx, data.get("dataset", {})),
@@ -530,6 +543,11 @@ def _refuse_secrets_in_list(ctx: _Context, items: list, key: str) -> None:
                                                        "of tables cannot name an environment variable")
                 if isinstance(value, dict | list):
                     _refuse_secrets_in_list(ctx, [value] if isinstance(value, dict) else value, f"{where}.{name}")
+
+
+def _poses(ctx: _Context, value: Any) -> PoseSettings:
+    ctx.check_keys(value, "poses", ("refine",))
+    return PoseSettings(refine=_choice(ctx, value, "poses", "refine", PoseSettings.refine, get_args(PoseRefinement)))
 
 
 def _dataset(ctx: _Context, value: Any) -> DatasetConfig:

@@ -5,6 +5,7 @@ the labels of the world itself."""
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 
 from bimlabel_core.bim.ifc_model import read_models
@@ -17,7 +18,8 @@ def realistic(tmp_path_factory):
     """The site and its truth labelled with the true poses; (site files, OUT, validate --json). One date,
     8 photos a ring: neighbours 45 degrees apart, close enough for occlusion = "multiview"."""
     root = tmp_path_factory.mktemp("realistic")
-    files = make_demo_site(root / "site", dataclasses.replace(SMALL, realistic=True, photos_per_ring=8, dates=("2026-06-15",)), run_sfm=False)
+    settings = dataclasses.replace(SMALL, realistic=True, photos_per_ring=8, dates=("2026-06-15",))
+    files = make_demo_site(root / "site", settings, run_sfm=False)
     out = root / "out"
     for site in (files["site"], files["truth"]):
         result = bimlabel("label", site, "--out", out, "--quiet")
@@ -110,3 +112,49 @@ def _annotations(out, name: str) -> list[dict]:
 def test_naive_labels_carry_no_score(realistic):
     _, out, _ = realistic
     assert not any("score" in a or "score" in a["attributes"] for a in _annotations(out, "demo_realistic"))
+
+
+def _injected(files, name: str, refine: bool):
+    """The site with its registration 5 cm and 0.3 degrees off (a turn about the site, then a shift), and
+    with [poses] refine = "icp" where asked."""
+    from scipy.spatial.transform import Rotation
+
+    axis = np.array([0.3, 0.5, 0.8]) / np.linalg.norm([0.3, 0.5, 0.8])
+    rotation = Rotation.from_rotvec(np.radians(0.3) * axis).as_matrix()
+    centre, shift = np.array([8.0, 6.0, 3.0]), 0.05 * np.array([0.6, -0.6, 0.5]) / np.linalg.norm([0.6, -0.6, 0.5])
+    matrix = np.eye(4)
+    matrix[:3, :3], matrix[:3, 3] = rotation, centre - rotation @ centre + shift
+    rows = "[" + ", ".join("[" + ", ".join(f"{v:.12g}" for v in row) + "]" for row in matrix) + "]"
+    text = files["site"].read_text().replace('name = "demo_realistic"', f'name = "{name}"', 1)
+    assert 'registration = "identity"' in text
+    text = text.replace('registration = "identity"', f"registration = {{world_from_sfm = {rows}}}")
+    site = files["site"].with_name(f"{name}.toml")
+    site.write_text(text + ('\n[poses]\nrefine = "icp"\n' if refine else ""))
+    return site
+
+
+def test_a_registration_5_cm_and_0_3_degrees_off_is_refined_against_the_bim_surface(realistic):
+    files, out, naive = realistic
+    root = out.parent
+    figures = {}
+    for name, refine in (("demo_realistic_off", False), ("demo_realistic_refined", True)):
+        result = bimlabel("label", _injected(files, name, refine), "--out", out, "--quiet")
+        assert result.returncode == 0, result.stderr
+        documents = [json.loads((out / name / "dataset" / "annotations" / f"instances_{s}.json").read_text())
+                     for s in ("train", "val", "test")]
+        merged = {k: [r for d in documents for r in d[k]] for k in ("images", "annotations")}
+        merged["categories"] = documents[0]["categories"]
+        (root / f"{name}.json").write_text(json.dumps(merged))
+        result = bimlabel("validate", root / f"{name}.json", root / "demo_realistic_truth.json", "--json")
+        assert result.returncode == 0, result.stderr
+        figures[name] = json.loads(result.stdout)
+    off, refined = figures["demo_realistic_off"], figures["demo_realistic_refined"]
+    assert off["p_o_mean"] < naive["p_o_mean"] - 0.03  # the error costs labels ...
+    assert refined["p_o_mean"] > naive["p_o_mean"] - 0.01 and refined["iou_mean"] > naive["iou_mean"] - 0.01
+    report = json.loads((out / "demo_realistic_refined" / "cache" / "observations" / "2026-06-15"
+                         / "registration.json").read_text())
+    refinement = report["refinement"]
+    assert refinement["applied"] and abs(refinement["turn_deg"] - 0.3) < 0.05, refinement
+    assert np.allclose(report["world_from_sfm"], np.eye(4), atol=2e-3)  # the error taken back out
+    assert "refinement" not in json.loads((out / "demo_realistic_off" / "cache" / "observations" / "2026-06-15"
+                                           / "registration.json").read_text())

@@ -155,6 +155,11 @@ def test_the_occlusion_methods_parse(tmp_path, occlusion):
     assert site.labels.occlusion == occlusion and LabelSettings().occlusion == "none"
 
 
+def test_pose_refinement_is_off_unless_asked_for(tmp_path):
+    assert read_site(_write(tmp_path, MINIMAL_SITE)).poses.refine == "none"
+    assert read_site(_write(tmp_path, _site(tail='[poses]\nrefine = "icp"\n'))).poses.refine == "icp"
+
+
 def test_observations_for_selects_dates_in_file_order_and_names_an_unknown_date(tmp_path):
     site = read_site(_write(tmp_path, FULL_SITE))
     assert site.observations_for(None) == site.observations
@@ -230,6 +235,7 @@ BAD_SITES = {
     "unknown backend": (_site(tail='[render]\nbackend = "vulkan"\n'), r"render\.backend: 'vulkan' is not"),
     "zero batch": (_site(tail="[render]\nbatch_size = 0\n"), r"render\.batch_size: expected an integer >= 1"),
     "bad fraction": (_site(tail="[labels]\nmin_visib_fract = 1.5\n"), r"labels\.min_visib_fract: expected"),
+    "unknown refinement": (_site(tail='[poses]\nrefine = "bundle"\n'), r"poses\.refine: 'bundle' is not one of none, icp"),
     "unknown occlusion": (_site(tail='[labels]\nocclusion = "depth"\n'),
                           r"labels\.occlusion: 'depth' is not one of none, points, multiview"),
     "no observations": (HEAD + "observations = []\n", r"observations: expected one or more"),

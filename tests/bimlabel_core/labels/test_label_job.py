@@ -53,7 +53,12 @@ def test_a_job_without_the_row_of_one_of_its_photos_has_no_key(tmp_path):
 
 def _points(folder, shift_m: float = 0.0):
     """A point table and its views file in folder (as the observation writes them)."""
-    from bimlabel_core.cameras.point_table import POINT_TABLE_FILE, POINT_VIEWS_FILE, write_point_table, write_point_views
+    from bimlabel_core.cameras.point_table import (
+        POINT_TABLE_FILE,
+        POINT_VIEWS_FILE,
+        write_point_table,
+        write_point_views,
+    )
     from bimlabel_core.cameras.poses import pose_set_from_images
 
     folder.mkdir(exist_ok=True)
