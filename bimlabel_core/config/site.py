@@ -148,7 +148,7 @@ class LabelSettings:
     occlusion: Occlusion = "none"
     """Leave out of every label the pixels where something the BIM does not hold stands in front of the
     element: 'points' finds it from the reconstruction's points that lie in front of the rendered BIM
-    surface, grown into masks along the photo's edges (decodes every photo, at most 2048 px wide);
+    surface, grown into masks along the photo's edges (decodes every photo, at most 1024 px wide);
     'multiview' compares each photo with up to 4 neighbouring photos through the BIM surface
     (labels.multiview_occlusion: decodes them at most 800 px wide and renders their depth small);
     'none' leaves labels as rendered. Both give each annotation a ``score``."""

@@ -17,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bimlabel_core.cameras.camera_models import Camera, grid_rays, world_to_pixels
+from bimlabel_core.labels.reduced_size import check_reduced, sampled_pixels, to_full_size
 
 
 @dataclass(frozen=True)
@@ -80,12 +81,23 @@ class View:
 
 @dataclass(frozen=True)
 class Consistency:
-    """What the neighbours say about one photo's element pixels, at full size."""
+    """What the neighbours say about one photo's element pixels, on its reduced grid."""
 
-    occluded: npt.NDArray[np.bool_]
-    """(h, w) element pixels that a neighbour sees and none agrees with."""
-    confirmed: npt.NDArray[np.bool_]
-    """(h, w) element pixels that at least one neighbour agrees with."""
+    occluded_small: npt.NDArray[np.bool_]
+    """(h / f, w / f) element pixels that a neighbour sees and none agrees with."""
+    confirmed_small: npt.NDArray[np.bool_]
+    """(h / f, w / f) element pixels that at least one neighbour agrees with."""
+    factor: int
+    """f: the reduced pixel (i, j) stands for the full-size pixels (i f .., j f ..)."""
+
+    def occluded(self, width: int, height: int) -> npt.NDArray[np.bool_]:
+        """(height, width) the occluded pixels at full size (element pixels or not: the caller's index
+        says which are elements)."""
+        return to_full_size(self.occluded_small, width, height, self.factor)
+
+    def confirmed(self, width: int, height: int) -> npt.NDArray[np.bool_]:
+        """(height, width) the confirmed pixels at full size."""
+        return to_full_size(self.confirmed_small, width, height, self.factor)
 
 
 def _grey(image_bgr: npt.NDArray[np.uint8], sigma_px: float = 0.0) -> npt.NDArray[np.float32]:
@@ -97,8 +109,7 @@ def _grey(image_bgr: npt.NDArray[np.uint8], sigma_px: float = 0.0) -> npt.NDArra
 
 def _small_grid(size_px: int, small: int, factor: int) -> tuple[np.ndarray, np.ndarray]:
     """(full-size pixel index sampled, pixel position of the reduced pixel's centre) per reduced pixel."""
-    k = np.arange(small)
-    return np.minimum(k * factor + factor // 2, size_px - 1), (k + 0.5) * factor
+    return sampled_pixels(size_px, small, factor), (np.arange(small) + 0.5) * factor
 
 
 def photo_consistency(view: View, element_index: npt.NDArray[np.int32], depth_m: npt.NDArray[np.float32],
@@ -109,6 +120,7 @@ def photo_consistency(view: View, element_index: npt.NDArray[np.int32], depth_m:
 
     height, width = element_index.shape
     small_h, small_w = view.image_bgr.shape[:2]
+    check_reduced(view.image_bgr.shape, width, height, view.factor)
     rows, rows_px = _small_grid(height, small_h, view.factor)
     cols, cols_px = _small_grid(width, small_w, view.factor)
     index_small = element_index[np.ix_(rows, cols)]
@@ -154,11 +166,7 @@ def photo_consistency(view: View, element_index: npt.NDArray[np.int32], depth_m:
     occluded_small = big[labels]
     # pixels no patch compared (a window across an element's edge) take the state of an occluded neighbour
     occluded_small |= (cv2.dilate(occluded_small.astype(np.uint8), kernel) > 0) & on_element & (seen == 0)
-    full_rows = np.minimum(np.arange(height) // view.factor, small_h - 1)
-    full_cols = np.minimum(np.arange(width) // view.factor, small_w - 1)
-    on = element_index >= 0
-    return Consistency(occluded_small[np.ix_(full_rows, full_cols)] & on,
-                       (agreed & ~occluded_small)[np.ix_(full_rows, full_cols)] & on)
+    return Consistency(occluded_small & on_element, agreed & ~occluded_small & on_element, view.factor)
 
 
 class _Patches:
@@ -239,11 +247,15 @@ def _visible(other: View, pixels: np.ndarray, points_world: np.ndarray, settings
     return inside & (z <= front + settings.hidden_margin_m + 0.01 * np.abs(z))
 
 
-def confirmed_share(confirmed: npt.NDArray[np.bool_], element_index: npt.NDArray[np.int32], elements
-                    ) -> dict[int, float]:
-    """Per element: the share of its pixels in element_index that another view confirms (its score)."""
-    size = int(element_index.max()) + 1 if element_index.size else 0
-    flat = element_index.reshape(-1)
-    total = np.bincount(flat[flat >= 0], minlength=size)
-    good = np.bincount(element_index[confirmed & (element_index >= 0)], minlength=size)
+def confirmed_share(consistency: Consistency, element_index: npt.NDArray[np.int32], elements) -> dict[int, float]:
+    """Per element: the share of its pixels in element_index (full size, occluded pixels taken out) that
+    another view confirms (its score), counted on the reduced grid."""
+    height, width = element_index.shape
+    small_h, small_w = consistency.confirmed_small.shape
+    rows = sampled_pixels(height, small_h, consistency.factor)
+    cols = sampled_pixels(width, small_w, consistency.factor)
+    index = element_index[np.ix_(rows, cols)]
+    size = max([int(index.max()) + 1 if index.size else 0, *(int(e) + 1 for e in elements)])
+    total = np.bincount(index[index >= 0], minlength=size)
+    good = np.bincount(index[consistency.confirmed_small & (index >= 0)], minlength=size)
     return {int(e): round(float(good[e]) / int(total[e]), 4) if total[e] else 0.0 for e in elements}

@@ -16,6 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bimlabel_core.cameras.camera_models import Camera, img_from_cam
+from bimlabel_core.labels.reduced_size import check_reduced, sampled_pixels, to_full_size
 
 OCCLUDER, SURFACE = 2, 1
 """Watershed marker values."""
@@ -35,7 +36,7 @@ class OcclusionSettings:
     """Points with a larger mean reprojection error are left out."""
     reach: float = 0.06
     """An occluder mask reaches at most this share of the image diagonal from its nearest occluder point."""
-    work_px: int = 2048
+    work_px: int = 1024
     """The photo is decoded at 1/2, 1/4 or 1/8 size until its long side is at most this (JPEG decodes
     reduced sizes at a fraction of the cost); the mask is grown there and scaled back."""
 
@@ -90,14 +91,6 @@ def point_evidence(camera: Camera, cam_from_world: npt.ArrayLike, points_world: 
     return PointEvidence(xy[front], xy[on], element[on])
 
 
-def reduction(width: int, height: int, work_px: int) -> int:
-    """The JPEG reduced-decode factor (1, 2, 4 or 8) that brings the long side to at most work_px."""
-    factor = 1
-    while max(width, height) / factor > work_px and factor < 8:
-        factor *= 2
-    return factor
-
-
 def occluder_mask(image_bgr: npt.NDArray[np.uint8], factor: int, element_index: npt.NDArray[np.int32],
                   evidence: PointEvidence, settings: OcclusionSettings = OcclusionSettings()
                   ) -> npt.NDArray[np.bool_]:
@@ -112,10 +105,8 @@ def occluder_mask(image_bgr: npt.NDArray[np.uint8], factor: int, element_index: 
     if not len(evidence.occluder_px):
         return np.zeros((height, width), bool)
     small_h, small_w = image_bgr.shape[:2]
-    if abs(small_w - width / factor) >= 1 or abs(small_h - height / factor) >= 1:
-        raise ValueError(f"the reduced photo is {small_w} x {small_h} px, not 1/{factor} of {width} x {height} px")
-    rows = np.minimum(np.arange(small_h) * factor + factor // 2, height - 1)
-    cols = np.minimum(np.arange(small_w) * factor + factor // 2, width - 1)
+    check_reduced(image_bgr.shape, width, height, factor)
+    rows, cols = sampled_pixels(height, small_h, factor), sampled_pixels(width, small_w, factor)
     on_element = element_index[np.ix_(rows, cols)] >= 0
     seeds = np.minimum(evidence.occluder_px // factor, [small_w - 1, small_h - 1])
     surface = np.minimum(evidence.surface_px // factor, [small_w - 1, small_h - 1])
@@ -128,9 +119,7 @@ def occluder_mask(image_bgr: npt.NDArray[np.uint8], factor: int, element_index: 
     markers[seeds[:, 1], seeds[:, 0]] = OCCLUDER
     cv2.watershed(np.ascontiguousarray(image_bgr), markers)
     hidden = (markers == OCCLUDER) & ~far
-    full_rows = np.minimum(np.arange(height) // factor, small_h - 1)
-    full_cols = np.minimum(np.arange(width) // factor, small_w - 1)
-    return hidden[np.ix_(full_rows, full_cols)] & (element_index >= 0)
+    return to_full_size(hidden, width, height, factor) & (element_index >= 0)
 
 
 def label_scores(evidence: PointEvidence, element_index: npt.NDArray[np.int32], elements) -> dict[int, float | None]:

@@ -15,13 +15,8 @@ from bimlabel_core.files.image_header import read_photo
 from bimlabel_core.labels.label_job import LabelJob
 from bimlabel_core.labels.labelling_state import LabellingState
 from bimlabel_core.labels.multiview_occlusion import MultiviewSettings, View, confirmed_share, photo_consistency
-from bimlabel_core.labels.occluder_points import (
-    OcclusionSettings,
-    label_scores,
-    occluder_mask,
-    point_evidence,
-    reduction,
-)
+from bimlabel_core.labels.occluder_points import OcclusionSettings, label_scores, occluder_mask, point_evidence
+from bimlabel_core.labels.reduced_size import reduction
 
 
 class PointsOcclusion:
@@ -110,20 +105,23 @@ class MultiviewOcclusion:
 
     def hide(self, name: str, photo: Path, pose, index: np.ndarray, depth_m: np.ndarray, renderer,
              state: LabellingState):
-        """Set the pixels of index that an occluder hides to -1 (in place); returns the confirmed pixels."""
+        """Set the pixels of index that an occluder hides to -1 (in place); returns the Consistency (None:
+        no neighbour could be compared)."""
         own = self._view(name, renderer, state, with_depth=False)
         others = [v for v in (self._view(n, renderer, state, with_depth=True) for n in self.neighbours.get(name, ()))
                   if v is not None]
         if own is None or not others:
-            return np.zeros(index.shape, bool)
+            return None
         with state.compute_slots.slot():
             consistency = photo_consistency(own, index, depth_m, others, self.settings)
-            index[consistency.occluded] = -1
-        return consistency.confirmed
+            index[consistency.occluded(index.shape[1], index.shape[0])] = -1
+        return consistency
 
-    def scores(self, confirmed, index: np.ndarray, elements) -> dict[int, float]:
-        """Per label: the share of its pixels that another view confirms."""
-        return confirmed_share(confirmed, index, elements)
+    def scores(self, consistency, index: np.ndarray, elements) -> dict[int, float | None]:
+        """Per label: the share of its pixels that another view confirms (None: no neighbour to tell)."""
+        if consistency is None:
+            return {int(e): None for e in elements}
+        return confirmed_share(consistency, index, elements)
 
 
 def occlusion_step(job: LabelJob, poses: dict) -> PointsOcclusion | MultiviewOcclusion | None:

@@ -6,7 +6,8 @@ import pytest
 
 from bimlabel_core.cameras.camera_models import world_to_pixels
 from bimlabel_core.labels.multiview_occlusion import View, confirmed_share, photo_consistency
-from bimlabel_core.labels.occluder_points import label_scores, occluder_mask, point_evidence, reduction
+from bimlabel_core.labels.occluder_points import label_scores, occluder_mask, point_evidence
+from bimlabel_core.labels.reduced_size import reduction, to_full_size
 from bimlabel_core.labels.view_neighbours import view_neighbours
 from tests.bimlabel_core.labels.occlusion_scene import (
     HEIGHT,
@@ -29,21 +30,22 @@ def _view(x_m: float, gain: float = 1.0, with_plate: bool = True, depth: bool = 
 
 def test_neighbours_see_the_plate_in_front_of_the_wall_as_an_occluder_whatever_their_exposure():
     shot = photo(0.0)
-    seen = photo_consistency(_view(0.0, depth=False), shot["element_index"], shot["depth_m"],
-                             [_view(-1.0, gain=0.8), _view(1.0, gain=1.25)])
+    found = photo_consistency(_view(0.0, depth=False), shot["element_index"], shot["depth_m"],
+                              [_view(-1.0, gain=0.8), _view(1.0, gain=1.25)])
+    occluded, confirmed = found.occluded(WIDTH, HEIGHT), found.confirmed(WIDTH, HEIGHT)
     assert shot["occluded"].sum() > 2000
-    assert iou(seen.occluded, shot["occluded"]) > 0.85
-    assert (seen.occluded & ~shot["occluded"]).sum() < 0.01 * (~shot["occluded"]).sum()
-    assert not (seen.confirmed & seen.occluded).any()
-    assert seen.confirmed[~shot["occluded"]].mean() > 0.8  # the open wall is confirmed
+    assert iou(occluded, shot["occluded"]) > 0.85
+    assert (occluded & ~shot["occluded"]).sum() < 0.01 * (~shot["occluded"]).sum()
+    assert not (confirmed & occluded).any()
+    assert confirmed[~shot["occluded"]].mean() > 0.8  # the open wall is confirmed
 
 
 def test_without_an_occluder_nothing_is_taken_out_and_every_view_alike_confirms():
     shot = photo(0.0, with_plate=False)
-    seen = photo_consistency(_view(0.0, with_plate=False, depth=False), shot["element_index"], shot["depth_m"],
-                             [_view(-1.0, with_plate=False), _view(1.0, with_plate=False)])
-    assert seen.occluded.sum() < 0.005 * seen.occluded.size
-    assert confirmed_share(seen.confirmed, shot["element_index"], [0])[0] > 0.9
+    found = photo_consistency(_view(0.0, with_plate=False, depth=False), shot["element_index"], shot["depth_m"],
+                              [_view(-1.0, with_plate=False), _view(1.0, with_plate=False)])
+    assert found.occluded(WIDTH, HEIGHT).sum() < 0.005 * WIDTH * HEIGHT
+    assert confirmed_share(found, shot["element_index"], [0])[0] > 0.9
 
 
 def test_a_neighbour_whose_rendered_surface_hides_the_point_is_not_compared():
@@ -53,8 +55,8 @@ def test_a_neighbour_whose_rendered_surface_hides_the_point_is_not_compared():
     blocked = _view(1.0)
     blocked = View(blocked.image_bgr, 1, blocked.camera, blocked.cam_from_world,
                    np.full_like(blocked.depth_m, 2.0))  # something rendered 2 m in front of it everywhere
-    seen = photo_consistency(_view(0.0, depth=False), shot["element_index"], shot["depth_m"], [blocked])
-    assert not seen.occluded.any() and not seen.confirmed.any()
+    found = photo_consistency(_view(0.0, depth=False), shot["element_index"], shot["depth_m"], [blocked])
+    assert not found.occluded_small.any() and not found.confirmed_small.any()
 
 
 def _observed(points: np.ndarray, occluded: np.ndarray) -> np.ndarray:
@@ -118,6 +120,17 @@ def test_the_mask_grown_on_a_reduced_photo_is_scaled_back_to_the_full_size(reduc
     assert iou(hidden, shot["occluded"]) > 0.7
     with pytest.raises(ValueError, match="not 1/3"):
         occluder_mask(small, 3, shot["element_index"], evidence)
+
+
+@pytest.mark.parametrize("width, height, factor", [(5472, 3648, 8), (1001, 777, 4), (1001, 777, 1)])
+def test_a_reduced_mask_scales_back_to_the_pixels_each_reduced_pixel_covers(width, height, factor):
+    rng = np.random.default_rng(0)
+    for small in ((-(-height // factor), -(-width // factor)), (height // factor, width // factor)):  # JPEG, PNG
+        mask = rng.random(small) < 0.3
+        full = to_full_size(mask, width, height, factor)
+        rows = np.minimum(np.arange(height) // factor, small[0] - 1)
+        cols = np.minimum(np.arange(width) // factor, small[1] - 1)
+        assert full.shape == (height, width) and np.array_equal(full, mask[np.ix_(rows, cols)])
 
 
 def test_the_reduction_brings_the_long_side_under_the_limit_in_powers_of_two():
