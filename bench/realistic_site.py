@@ -57,21 +57,39 @@ def _validate(out: Path, auto: str, truth: str) -> dict:
     return {k: summary[k] for k in KEYS}
 
 
-def bench_realistic_site(quick: bool = False) -> Path:
-    import dataclasses
+def _site(settings) -> tuple[dict, float | None]:
+    """The site's files, made anew (and the seconds it took), or with BIMLABEL_BENCH_REUSE_SITE=1 the ones
+    an earlier run made of the same settings (None seconds): the SfM takes minutes."""
+    import os
 
-    from bimlabel_core.synth.demo_site import DemoSettings, make_demo_site
+    from bimlabel_core.synth.demo_site import make_demo_site
 
+    stamp = WORK / "site" / "settings.txt"
+    if os.environ.get("BIMLABEL_BENCH_REUSE_SITE") == "1" and stamp.is_file() and stamp.read_text() == repr(settings):
+        if (WORK / "out").exists():
+            shutil.rmtree(WORK / "out")
+        site = WORK / "site"
+        return {"site": site / "site.toml", "truth": site / "truth.toml", "model": site / "model" / "frame.ifc",
+                "world": site / "world" / "world.ifc"}, None
     if WORK.exists():
         shutil.rmtree(WORK)
     WORK.mkdir(parents=True)
+    start = time.perf_counter()
+    files = make_demo_site(WORK / "site", settings, run_sfm=True)
+    stamp.write_text(repr(settings))
+    return files, time.perf_counter() - start
+
+
+def bench_realistic_site(quick: bool = False) -> Path:
+    import dataclasses
+
+    from bimlabel_core.synth.demo_site import DemoSettings
+
     settings = DemoSettings(realistic=True)
     if quick:
         settings = dataclasses.replace(settings, photos_per_ring=8, width=800, height=600,
                                        camera_params=(625.0, 625.0, 400.0, 300.0, -0.08, 0.015, 0.0005, -0.0003))
-    start = time.perf_counter()
-    files = make_demo_site(WORK / "site", settings, run_sfm=True)
-    made_s = time.perf_counter() - start
+    files, made_s = _site(settings)
     naive = files["truth"].with_name("naive.toml")  # the design with the true poses
     text = files["truth"].read_text()
     for old, new in (('"world/world.ifc"', '"model/frame.ifc"'),
@@ -102,7 +120,8 @@ def bench_realistic_site(quick: bool = False) -> Path:
         **{f"{occlusion}_sfm_poses": _validate(out, f"demo_realistic_{occlusion}", truth) for occlusion in OCCLUSION},
         "labelling_time_ratio": {occlusion: round(timings[f"occlusion_{occlusion}"] / timings["site"], 2)
                                  for occlusion in OCCLUSION},
-        "seconds": {"site_and_sfm": round(made_s, 1), **{f"label_{k}": v for k, v in timings.items()}},
+        "seconds": {"site_and_sfm": None if made_s is None else round(made_s, 1),
+                    **{f"label_{k}": v for k, v in timings.items()}},
         "note": "naive: no occlusion handling, no pose refinement; points / multiview: [labels] occlusion, "
                 "SfM poses (#23 goals: precision >= 0.97, IoU >= 0.95); labelling_time_ratio: the whole "
                 "bimlabel label run of the site with the method over the one without, 1280 x 960 photos",
