@@ -127,7 +127,8 @@ def _label_one(job, name, poses, renderer, labelled, semantic_table, category_of
                decodes: Future[None], occlusion: PointsOcclusion | MultiviewOcclusion | None = None) -> dict:
     """One photo's record, its label PNGs written; ValueError naming it when it cannot be labelled.
     decodes: the photo's decode check, waited for after the render and before anything is written.
-    occlusion: the points that find unmodelled occluders (None: labels as rendered)."""
+    occlusion: the step that takes unmodelled occluders out of the render (labels.occlusion_step; None:
+    labels as rendered)."""
     if name not in poses:
         raise ValueError(f"{name}: no pose in {job.cameras_path}")
     png_name = label_png_name(name)
