@@ -22,6 +22,7 @@ BENCHES = {
     "accuracy": "bench.accuracy:bench_accuracy",
     "realistic_site": "bench.realistic_site:bench_realistic_site",
     "occlusion_cost": "bench.occlusion_cost:bench_occlusion_cost",
+    "clean_options": "bench.clean_options:bench_clean_options",
     "pipeline": "bench.pipeline:bench_pipeline",
 }
 """name -> module:function, run in this order (the longest last)."""
