@@ -4,6 +4,7 @@ gets a score. One class per method, each with ``hide`` and ``scores``; :func:`oc
 
 from __future__ import annotations
 
+import dataclasses
 from collections import OrderedDict
 from pathlib import Path
 
@@ -65,7 +66,8 @@ class MultiviewOcclusion:
     """``occlusion = "multiview"``: each photo against its neighbours (job.neighbours)."""
 
     VIEWS_KEPT = 12
-    """Decoded neighbours (and their reduced depth) kept for the next photos of the batch."""
+    """Decoded photos (and their reduced depth) kept for the next photos of the batch: a photo that is one
+    photo's own and another's neighbour is decoded once."""
 
     def __init__(self, job: LabelJob, poses: dict, settings: MultiviewSettings | None = None):
         self.settings, self.poses = settings or MultiviewSettings(), poses
@@ -74,34 +76,36 @@ class MultiviewOcclusion:
         self._views: OrderedDict[str, View | None] = OrderedDict()
 
     def _view(self, name: str, renderer, state: LabellingState, with_depth: bool) -> View | None:
-        """The photo as a View (None: it is missing, does not decode, or has no pose: left out)."""
-        key = f"{name}\0{with_depth}"
-        if key in self._views:
-            self._views.move_to_end(key)
-            return self._views[key]
+        """The photo as a View (None: it is missing, does not decode, or has no pose: left out), decoded
+        once for the batch; its small depth rendered the first time a photo compares with it."""
+        if name in self._views:
+            self._views.move_to_end(name)
+            view = self._views[name]
+        else:
+            view = self._views[name] = self._decoded(name, state)
+            while len(self._views) > self.VIEWS_KEPT:
+                self._views.popitem(last=False)
+        if view is not None and with_depth and view.depth_m is None:
+            camera = view.camera
+            f = reduction(camera.width, camera.height, self.settings.depth_px)
+            small = rescaled(camera, -(-camera.width // f), -(-camera.height // f))
+            with state.compute_slots.slot():
+                depth = np.array(renderer.render(small, view.cam_from_world, with_depth=True).depth_m)
+            view = self._views[name] = dataclasses.replace(view, depth_m=depth)
+        return view
+
+    def _decoded(self, name: str, state: LabellingState) -> View | None:
         pose = self.poses.get(name)
         path = self.images_dir / name
-        view = None
-        if pose is not None and path.is_file():
-            camera = pose.camera
-            factor = reduction(camera.width, camera.height, self.settings.work_px)
-            try:
-                with state.decode_slot:
-                    image = read_photo(path, reduced=factor)
-            except ValueError:
-                image = None
-            if image is not None:
-                depth = None
-                if with_depth:
-                    f = reduction(camera.width, camera.height, self.settings.depth_px)
-                    small = rescaled(camera, -(-camera.width // f), -(-camera.height // f))
-                    with state.compute_slots.slot():
-                        depth = np.array(renderer.render(small, pose.cam_from_world, with_depth=True).depth_m)
-                view = View(image, factor, camera, pose.cam_from_world, depth)
-        self._views[key] = view
-        while len(self._views) > self.VIEWS_KEPT:
-            self._views.popitem(last=False)
-        return view
+        if pose is None or not path.is_file():
+            return None
+        factor = reduction(pose.camera.width, pose.camera.height, self.settings.work_px)
+        try:
+            with state.decode_slot:
+                image = read_photo(path, reduced=factor)
+        except ValueError:
+            return None
+        return View(image, factor, pose.camera, pose.cam_from_world)
 
     def hide(self, name: str, photo: Path, pose, index: np.ndarray, depth_m: np.ndarray, renderer,
              state: LabellingState):
