@@ -21,19 +21,32 @@ def realistic(tmp_path_factory):
     settings = dataclasses.replace(SMALL, realistic=True, photos_per_ring=8, dates=("2026-06-15",))
     files = make_demo_site(root / "site", settings, run_sfm=False)
     out = root / "out"
-    for site in (files["site"], files["truth"]):
-        result = bimlabel("label", site, "--out", out, "--quiet")
-        assert result.returncode == 0, result.stderr
-    merged = {}
-    for name in ("demo_realistic", "demo_realistic_truth"):
-        documents = [json.loads((out / name / "dataset" / "annotations" / f"instances_{s}.json").read_text())
-                     for s in ("train", "val", "test")]
-        merged[name] = {k: [r for d in documents for r in d[k]] for k in ("images", "annotations")}
-        merged[name]["categories"] = documents[0]["categories"]
-        (root / f"{name}.json").write_text(json.dumps(merged[name]))
-    result = bimlabel("validate", root / "demo_realistic.json", root / "demo_realistic_truth.json", "--json")
+    result = bimlabel("label", files["truth"], "--out", out, "--quiet")
     assert result.returncode == 0, result.stderr
-    return files, out, json.loads(result.stdout)
+    _merged(out, "demo_realistic_truth")
+    summary, _ = _label_and_validate(files["site"], "demo_realistic", out)
+    return files, out, summary
+
+
+def _merged(out, name: str) -> dict:
+    """The site's three COCO files as one document, also written beside OUT as <name>.json."""
+    documents = [json.loads((out / name / "dataset" / "annotations" / f"instances_{s}.json").read_text())
+                 for s in ("train", "val", "test")]
+    merged = {k: [r for d in documents for r in d[k]] for k in ("images", "annotations")}
+    merged["categories"] = documents[0]["categories"]
+    (out.parent / f"{name}.json").write_text(json.dumps(merged))
+    return merged
+
+
+def _label_and_validate(site, name: str, out) -> tuple[dict, dict]:
+    """Site `name` labelled from `site`; (its validate --json against the truth's labels, its merged COCO)."""
+    result = bimlabel("label", site, "--out", out, "--quiet")
+    assert result.returncode == 0, result.stderr
+    merged = _merged(out, name)
+    root = out.parent
+    result = bimlabel("validate", root / f"{name}.json", root / "demo_realistic_truth.json", "--json")
+    assert result.returncode == 0, result.stderr
+    return json.loads(result.stdout), merged
 
 
 def test_the_world_holds_the_design_as_built_and_what_the_design_does_not(realistic):
@@ -60,29 +73,20 @@ def test_naive_labels_of_the_realistic_site_cover_occluders_which_precision_sees
     assert summary["extra"] > 0  # labels of the missing elements and of elements hidden behind occluders
 
 
-def _variant(files, out, root, name: str, occlusion: str) -> dict:
+def _variant(files, out, name: str, occlusion: str) -> dict:
     """The site labelled with [labels] occlusion = `occlusion` as site `name`; its validate --json."""
     text = files["site"].read_text().replace('name = "demo_realistic"', f'name = "{name}"', 1)
     assert "[labels]" in text
     site = files["site"].with_name(f"{name}.toml")
     site.write_text(text.replace("[labels]", f'[labels]\nocclusion = "{occlusion}"', 1))
-    result = bimlabel("label", site, "--out", out, "--quiet")
-    assert result.returncode == 0, result.stderr
-    documents = [json.loads((out / name / "dataset" / "annotations" / f"instances_{s}.json").read_text())
-                 for s in ("train", "val", "test")]
-    merged = {k: [r for d in documents for r in d[k]] for k in ("images", "annotations")}
-    merged["categories"] = documents[0]["categories"]
-    (root / f"{name}.json").write_text(json.dumps(merged))
-    result = bimlabel("validate", root / f"{name}.json", root / "demo_realistic_truth.json", "--json")
-    assert result.returncode == 0, result.stderr
-    return {"summary": json.loads(result.stdout), "annotations": merged["annotations"], "site": site}
+    summary, merged = _label_and_validate(site, name, out)
+    return {"summary": summary, "annotations": merged["annotations"], "site": site}
 
 
 @pytest.mark.parametrize("occlusion", ["points", "multiview"])
 def test_occlusion_takes_the_occluders_out_of_the_labels_and_scores_each_label(realistic, occlusion):
     files, out, naive = realistic
-    root = out.parent
-    found = _variant(files, out, root, f"demo_realistic_{occlusion}", occlusion)
+    found = _variant(files, out, f"demo_realistic_{occlusion}", occlusion)
     summary = found["summary"]
     assert summary["pixel_precision"] > naive["pixel_precision"] + 0.01  # occluded pixels left out ...
     assert summary["p_o_mean"] > naive["p_o_mean"] - 0.05  # ... without losing much of the elements
@@ -104,9 +108,7 @@ def test_occlusion_takes_the_occluders_out_of_the_labels_and_scores_each_label(r
 
 
 def _annotations(out, name: str) -> list[dict]:
-    return [a for s in ("train", "val", "test")
-            for a in json.loads((out / name / "dataset" / "annotations" / f"instances_{s}.json").read_text())
-            ["annotations"]]
+    return _merged(out, name)["annotations"]
 
 
 def test_naive_labels_carry_no_score(realistic):
@@ -135,19 +137,8 @@ def _injected(files, name: str, refine: bool):
 
 def test_a_registration_5_cm_and_0_3_degrees_off_is_refined_against_the_bim_surface(realistic):
     files, out, naive = realistic
-    root = out.parent
-    figures = {}
-    for name, refine in (("demo_realistic_off", False), ("demo_realistic_refined", True)):
-        result = bimlabel("label", _injected(files, name, refine), "--out", out, "--quiet")
-        assert result.returncode == 0, result.stderr
-        documents = [json.loads((out / name / "dataset" / "annotations" / f"instances_{s}.json").read_text())
-                     for s in ("train", "val", "test")]
-        merged = {k: [r for d in documents for r in d[k]] for k in ("images", "annotations")}
-        merged["categories"] = documents[0]["categories"]
-        (root / f"{name}.json").write_text(json.dumps(merged))
-        result = bimlabel("validate", root / f"{name}.json", root / "demo_realistic_truth.json", "--json")
-        assert result.returncode == 0, result.stderr
-        figures[name] = json.loads(result.stdout)
+    figures = {name: _label_and_validate(_injected(files, name, refine), name, out)[0]
+               for name, refine in (("demo_realistic_off", False), ("demo_realistic_refined", True))}
     off, refined = figures["demo_realistic_off"], figures["demo_realistic_refined"]
     assert off["p_o_mean"] < naive["p_o_mean"] - 0.03  # the error costs labels ...
     assert refined["p_o_mean"] > naive["p_o_mean"] - 0.01 and refined["iou_mean"] > naive["iou_mean"] - 0.01
